@@ -1,0 +1,130 @@
+"""From a Scenario to the objects that run it: robots, gains, reference, disturbance, sensors.
+
+Everything here is derived, deterministically, from the scenario alone, so a plant and a
+controller in different processes (or on different machines) build the same run from the same
+file.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.ctm import ComputedTorque
+from common.disturbance import disturbance_table
+from common.gateway import Gateway, Limits
+from common.methods import Gains, make_estimate
+from common.plant import Friction, RigidBodyPlant
+from common.robots import Robot, load_robot
+from common.scenario import Scenario, ScenarioError, per_joint
+from common.sensors import Encoder, Tachometer
+from common.stability import StabilityReport, check
+from common.trajectory import Reference
+
+
+def robot_of(scenario: Scenario) -> Robot:
+    try:
+        return load_robot(scenario.robot)
+    except (ValueError, FileNotFoundError) as err:
+        raise ScenarioError(f"robot: {err}") from None
+
+
+def initial_q(scenario: Scenario, robot: Robot) -> np.ndarray:
+    if scenario.initial.q is None:
+        return robot.q_home.copy()
+    return per_joint(scenario.initial.q, robot.dof, "initial.q")
+
+
+def gains_of(scenario: Scenario, dof: int) -> Gains:
+    c = scenario.control
+    base = Gains.from_bandwidths(per_joint(c.wc, dof, "control.wc"), per_joint(c.wo, dof, "control.wo"),
+                                 per_joint(c.lpsi, dof, "control.lpsi"))
+    explicit = {name: per_joint(getattr(c, name), dof, f"control.{name}")
+                for name in ("kp", "kv", "lp", "lv") if getattr(c, name) is not None}
+    gamma = None if c.cdl_gamma is None else per_joint(c.cdl_gamma, dof, "control.cdl_gamma")
+    return Gains(
+        kp=explicit.get("kp", base.kp), kv=explicit.get("kv", base.kv),
+        lp=explicit.get("lp", base.lp), lv=explicit.get("lv", base.lv),
+        lpsi=base.lpsi, fd_cutoff=c.fd_cutoff, cdl_gamma=gamma,
+    )
+
+
+def stability_of(scenario: Scenario, dof: int) -> StabilityReport:
+    gains = gains_of(scenario, dof)
+    estimate = make_estimate(scenario.control.method, gains, scenario.period, scenario.control.discretisation)
+    return check(scenario.control.method, estimate, gains, scenario.period, scenario.delay)
+
+
+def require_stable(scenario: Scenario, dof: int) -> StabilityReport:
+    """The stability report, or a ScenarioError naming each failing joint and figure."""
+    report = stability_of(scenario, dof)
+    if not report.stable and not scenario.control.allow_unstable:
+        raise ScenarioError(
+            f"control gains of {scenario.control.method} fail the stability check "
+            f"(set control.allow_unstable=true to run anyway):\n  " + "\n  ".join(report.failures())
+        )
+    return report
+
+
+def reference_of(scenario: Scenario, robot: Robot) -> Reference:
+    tr, dof = scenario.trajectory, robot.dof
+    start = initial_q(scenario, robot) if tr.start == "initial" else np.zeros(dof)
+    target = (per_joint(tr.target, dof, "trajectory.target") if tr.target is not None
+              else start + per_joint(tr.offset, dof, "trajectory.offset"))
+    if tr.kind == "quintic" and tr.duration <= 0.0:
+        raise ScenarioError(f"trajectory.duration: must be positive, got {tr.duration}")
+    tc = per_joint(tr.time_constant, dof, "trajectory.time_constant")
+    if tr.kind == "exponential" and np.any(tc <= 0.0):
+        raise ScenarioError("trajectory.time_constant: must be positive")
+    return Reference(tr.kind, start, target, tr.duration, tc)
+
+
+def controller_of(scenario: Scenario, robot: Robot | None = None) -> ComputedTorque:
+    """The controller, on the nominal model; refuses gains that fail the sampled check."""
+    robot = robot or robot_of(scenario)
+    require_stable(scenario, robot.dof)
+    gains = gains_of(scenario, robot.dof)
+    estimate = make_estimate(scenario.control.method, gains, scenario.period, scenario.control.discretisation)
+    q0 = initial_q(scenario, robot)
+    observer_q0 = q0 if scenario.initial.observer == "measured" else np.zeros(robot.dof)
+    return ComputedTorque(robot, reference_of(scenario, robot), estimate, gains, scenario.delay, q0, observer_q0)
+
+
+def true_robot_of(scenario: Scenario, nominal: Robot) -> Robot:
+    m = scenario.mismatch
+    if len(m.payload_com) != 3:
+        raise ScenarioError(f"mismatch.payload_com: expected 3 coordinates, got {len(m.payload_com)}")
+    scale = per_joint(m.inertia_scale, nominal.dof, "mismatch.inertia_scale")
+    if np.any(scale <= 0.0):
+        raise ScenarioError("mismatch.inertia_scale: must be positive")
+    return nominal.perturbed(scale, m.payload_mass, np.array(m.payload_com))
+
+
+def plant_of(scenario: Scenario, nominal: Robot) -> RigidBodyPlant:
+    m, dof = scenario.mismatch, nominal.dof
+    friction = Friction(per_joint(m.viscous, dof, "mismatch.viscous"), per_joint(m.coulomb, dof, "mismatch.coulomb"),
+                        m.coulomb_smoothing)
+    return RigidBodyPlant(true_robot_of(scenario, nominal), friction, initial_q(scenario, nominal),
+                          per_joint(scenario.initial.dq, dof, "initial.dq"), scenario.period, scenario.plant.substeps)
+
+
+def disturbance_of(scenario: Scenario, dof: int) -> np.ndarray:
+    d = scenario.disturbance
+    return disturbance_table(d.kind, per_joint(d.magnitude, dof, "disturbance.magnitude"), scenario.steps,
+                             scenario.period, start=d.start, frequencies=d.frequencies, bandwidth=d.bandwidth,
+                             seed=d.seed)
+
+
+def sensors_of(scenario: Scenario, dof: int) -> tuple[Encoder, Tachometer | None]:
+    """The encoder, and a tachometer only where the method reads one (CV)."""
+    s = scenario.sensors
+    tachometer = None
+    if scenario.control.method == "CV":
+        tachometer = Tachometer(per_joint(s.tachometer_noise, dof, "sensors.tachometer_noise"), s.seed)
+    return Encoder(s.encoder_resolution), tachometer
+
+
+def gateway_of(scenario: Scenario, nominal: Robot, q0: np.ndarray) -> Gateway:
+    g = scenario.gateway
+    limit = nominal.torque_limit if g.torque_limit is None else per_joint(g.torque_limit, nominal.dof, "gateway.torque_limit")
+    limits = Limits(limit, g.torque_rate_limit, g.watchdog_misses, g.watchdog_timeout)
+    return Gateway(limits, scenario.period, nominal.gravity(q0))

@@ -1,0 +1,52 @@
+"""Reference trajectories q_d(t) with their first two derivatives, from rest to rest."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Reference:
+    """q_d(t) from `start` to `target`: a quintic of `duration` seconds (zero velocity and
+    acceleration at both ends), the critically damped exponential
+    target + (start − target)(1 + λt + λ²t²/2) e^(−λt) with λ = 1/time_constant per joint
+    (zero velocity and acceleration at t = 0), or a constant hold."""
+
+    kind: str
+    start: np.ndarray
+    target: np.ndarray
+    duration: float = 2.0
+    time_constant: np.ndarray | None = None
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q_d, q̇_d, q̈_d) at time t."""
+        delta = self.target - self.start
+        if self.kind == "hold":
+            zero = np.zeros_like(self.start)
+            return self.start.copy(), zero, zero.copy()
+        if self.kind == "quintic":
+            s, ds, dds = _quintic(min(max(t / self.duration, 0.0), 1.0))
+            if t >= self.duration:
+                ds = dds = 0.0
+            return self.start + delta * s, delta * ds / self.duration, delta * dds / self.duration**2
+        if self.kind == "exponential":
+            lam = 1.0 / self.time_constant
+            x = lam * t
+            decay = np.exp(-x)
+            # s(t) = 1 − (1 + x + x²/2) e^(−x);  ṡ = λ x²/2 e^(−x);  s̈ = λ² (x − x²/2) e^(−x)
+            s = 1.0 - (1.0 + x + 0.5 * x**2) * decay
+            ds = lam * 0.5 * x**2 * decay
+            dds = lam**2 * (x - 0.5 * x**2) * decay
+            return self.start + delta * s, delta * ds, delta * dds
+        raise ValueError(f"unknown trajectory kind {self.kind!r}")
+
+
+def _quintic(s: float) -> tuple[float, float, float]:
+    """10s³ − 15s⁴ + 6s⁵ and its derivatives in s."""
+    return (
+        10 * s**3 - 15 * s**4 + 6 * s**5,
+        30 * s**2 - 60 * s**3 + 30 * s**4,
+        60 * s - 180 * s**2 + 120 * s**3,
+    )

@@ -137,6 +137,13 @@ class Robot:
         return Robot(self.name, model, self.q_home.copy())
 
 
+# The Panda's usual ready pose. panda6 locks joint 2 at its −π/4 there: locked at 0, joints 1 and 3
+# would be coaxial and the 6-link arm kinematically degenerate.
+PANDA_HOME = np.array([0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4])
+PANDA6_HOME = np.delete(PANDA_HOME, 1)
+FINGERS = ["panda_finger_joint1", "panda_finger_joint2"]
+
+
 def _without_hand(urdf: str) -> str:
     """The Panda URDF with the hand and fingers removed: the bare arm of the paper's Table II."""
     root = ET.fromstring(urdf)
@@ -151,17 +158,15 @@ def _without_hand(urdf: str) -> str:
 
 
 def _panda(locked: list[str], with_hand: bool) -> pin.Model:
+    """The Panda with `locked` joints fixed at their value in the ready pose."""
     urdf = panda_urdf_path().read_text()
     full = pin.buildModelFromXML(urdf if with_hand else _without_hand(urdf))
     q_ref = pin.neutral(full)
+    q_ref[:7] = PANDA_HOME
     ids = [full.getJointId(name) for name in locked if full.existJointName(name)]
     return pin.buildReducedModel(full, ids, q_ref)
 
 
-# The Panda's usual ready pose; panda6 has joint 2 locked at 0 (upper arm upright) and its own home.
-PANDA_HOME = np.array([0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4])
-PANDA6_HOME = np.array([0.0, 0.0, -math.pi / 2, 0.0, math.pi / 2, math.pi / 4])
-FINGERS = ["panda_finger_joint1", "panda_finger_joint2"]
 
 
 def load_robot(name: str) -> Robot:

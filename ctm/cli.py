@@ -1,0 +1,162 @@
+"""The `ctm` command line."""
+
+from __future__ import annotations
+
+import json
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+
+from common.scenario import ScenarioError, builtin_names, load_scenario
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
+console = Console()
+err_console = Console(stderr=True)
+
+
+class MethodName(str, Enum):
+    CV = "CV"
+    FD = "FD"
+    OB = "OB"
+    CDL = "CDL"
+    PM = "PM"
+
+
+def fail(message: str, code: int = 2) -> None:
+    err_console.print(f"[red]error:[/red] {message}", highlight=False)
+    raise typer.Exit(code)
+
+
+def scenario_from_cli(name: str, method: MethodName | None, overrides: list[str] | None, mode: str | None = None):
+    """The scenario with --method, --mode and --set applied, or a clean exit naming the problem."""
+    sets = list(overrides or [])
+    if method is not None:
+        sets.append(f"control.method={method.value}")
+    if mode is not None:
+        sets.append(f"clock.mode={mode}")
+    try:
+        return load_scenario(name, sets)
+    except ScenarioError as err:
+        fail(str(err))
+
+
+@app.command()
+def scenarios() -> None:
+    """List the built-in scenarios."""
+    for name in builtin_names():
+        scenario = load_scenario(name)
+        console.print(f"[bold]{name}[/bold]  {scenario.robot}, {scenario.control.method}, "
+                      f"{scenario.duration:g} s — {scenario.description}", highlight=False)
+
+
+@app.command()
+def gains(
+    wc: Annotated[float, typer.Option(help="ω_c: K_p = ω_c², K_v = 2ω_c [rad/s]")] = 10.0,
+    wo: Annotated[float, typer.Option(help="ω_o: L_p = 2ω_o, L_v = ω_o² [rad/s]")] = 30.0,
+    lpsi: Annotated[float, typer.Option(help="L_ψ of the robust integrator")] = 21600.0,
+    rate: Annotated[float, typer.Option(help="loop rate [Hz]")] = 1000.0,
+    delay: Annotated[int, typer.Option(help="transport delay [ticks], 0 or 1")] = 0,
+    method: Annotated[MethodName, typer.Option(help="control method")] = MethodName.PM,
+    discretisation: Annotated[str, typer.Option(help="observer sampling: exact or euler")] = "exact",
+    inertia_scale: Annotated[float, typer.Option(help="β = M⁻¹M̂ of the plant (1: exact model)")] = 1.0,
+    as_json: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
+) -> None:
+    """Check a gain set: A_F and A_L eigenvalues, the Routh bound, the sampled closed loop.
+
+    Exits 0 when every check passes, 1 when any fails."""
+    import numpy as np
+
+    from common.methods import Gains, make_estimate
+    from common.stability import check
+
+    if delay < 0:
+        fail("--delay must be 0 or more")
+    g = Gains.from_bandwidths(np.array([wc]), np.array([wo]), np.array([lpsi]))
+    try:
+        estimate = make_estimate(method.value, g, 1.0 / rate, discretisation)
+    except ValueError as err:
+        fail(str(err))
+    report = check(method.value, estimate, g, 1.0 / rate, delay, inertia_scale)
+    if as_json:
+        print(json.dumps({
+            "method": method.value, "wc": wc, "wo": wo, "lpsi": lpsi, "rate": rate, "delay": delay,
+            "discretisation": discretisation, "inertia_scale": inertia_scale,
+            "continuous_stable": report.continuous_stable, "discrete_stable": report.discrete_stable,
+            "routh_bound": report.routh_bound[0], "spectral_radius": report.spectral_radius[0],
+            "eigenvalues": {k: [[p.real, p.imag] for p in v] for k, v in report.continuous_poles[0].items()},
+            "failures": report.failures(),
+        }))
+    else:
+        for name, poles in report.continuous_poles[0].items():
+            console.print(f"{name:4} eigenvalues: " + ", ".join(f"{p.real:.4g}{p.imag:+.4g}j" for p in poles))
+        if method.value == "PM":
+            verdict = "ok" if lpsi < report.routh_bound[0] else "VIOLATED"
+            console.print(f"Routh bound L_ψ < L_p·L_v = {report.routh_bound[0]:.6g}: {verdict}")
+        console.print(f"continuous: {'stable' if report.continuous_stable else 'UNSTABLE'}")
+        console.print(f"sampled at {rate:g} Hz, delay {delay}, {discretisation}: spectral radius "
+                      f"{report.spectral_radius[0]:.6f} → {'stable' if report.discrete_stable else 'UNSTABLE'}")
+    raise typer.Exit(0 if report.stable else 1)
+
+
+@app.command()
+def run(
+    scenario: Annotated[str, typer.Argument(help="built-in scenario name or TOML path")] = "paper-2link",
+    method: Annotated[Optional[MethodName], typer.Option(help="override control.method")] = None,
+    mode: Annotated[Optional[str], typer.Option(help="lockstep or realtime (override clock.mode)")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="FIELD=VALUE override, repeatable")] = None,
+    inproc: Annotated[bool, typer.Option("--inproc", help="plant and controller in this process, no Zenoh")] = False,
+    out: Annotated[Path, typer.Option(help="directory for the MCAP log")] = Path("runs"),
+    as_json: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
+) -> None:
+    """Run a scenario and print its per-joint metrics."""
+    from common.loop import run_inproc
+    from common.metrics import evaluate
+
+    chosen = scenario_from_cli(scenario, method, set_, mode)
+    try:
+        if inproc:
+            result = evaluate(run_inproc(chosen))
+        else:
+            from ctm.launch import run_distributed
+
+            result = run_distributed(chosen, out, progress=not as_json)
+    except ScenarioError as err:
+        fail(str(err))
+    show(result, as_json)
+
+
+def show(result: dict, as_json: bool) -> None:
+    from ctm.tables import metrics_table, timing_line
+
+    if as_json:
+        print(json.dumps(result))
+        return
+    console.print(metrics_table(result))
+    if result.get("mode") == "realtime" or result.get("deadline_misses"):
+        console.print(timing_line(result))
+    if result.get("mcap"):
+        console.print(f"log: {result['mcap']}")
+
+
+@app.command()
+def schema(
+    out: Annotated[Optional[Path], typer.Option(help="write one <Name>.json per message here")] = None,
+) -> None:
+    """Print the JSON Schemas of the wire messages (for gateways written without Python)."""
+    from common.messages import SCHEMA_HASH, all_schemas
+
+    schemas = all_schemas()
+    if out is None:
+        print(json.dumps({"schema_hash": SCHEMA_HASH, "messages": schemas}, indent=2))
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    for name, body in schemas.items():
+        (out / f"{name}.json").write_text(json.dumps(body, indent=2))
+    console.print(f"wrote {len(schemas)} schemas to {out} (schema hash {SCHEMA_HASH})")
+
+
+if __name__ == "__main__":
+    app()

@@ -19,7 +19,7 @@ gain checks analyse.
 - CDL: conventional dual loop: OB's observer is driven by ν including u_ψ, and
        u_ψ = Ψ(q − q̂) with the stable filter Ψ(s) = −N(s) Q(s), N(s) = s² + (L_p + K_v)s +
        (L_v + K_v L_p), Q(s) = γ / (s³ + L_p s² + L_v s + γ), sampled by Tustin's rule on the
-       a-priori residual q_k − q̄_k.
+       observer's residual, its DC gain matched to the sampled observer.
 """
 
 from __future__ import annotations
@@ -140,7 +140,11 @@ def cdl_filter(lp: float, lv: float, kv: float, gamma: float) -> tuple[np.ndarra
 
 
 class ConventionalDualLoop:
-    """CDL: OB's observer driven by ν including u_ψ, and u_ψ = Ψ(residual) with a stable Ψ."""
+    """CDL: OB's observer driven by ν including u_ψ, and u_ψ = Ψ(residual) with a stable Ψ.
+
+    CDL has no integrator: it removes a constant disturbance only because Ψ(0) = −N(0) cancels
+    the observer's steady-state residual exactly. Sampling shifts that residual by O(T), so the
+    sampled Ψ is rescaled to the DC gain that the sampled observer needs (`dc_gain`)."""
 
     def __init__(self, gains: Gains, period: float, discretisation: str = "exact") -> None:
         self.observer = Observer([gains.lp, gains.lv], period, discretisation)
@@ -149,12 +153,26 @@ class ConventionalDualLoop:
         for j in range(gains.dof):
             num, den = cdl_filter(gains.lp[j], gains.lv[j], gains.kv[j], gamma[j])
             a, b, c, d, _ = signal.cont2discrete(signal.tf2ss(num, den), period, method="bilinear")
-            filters.append((a, b[:, 0], c[0], d[0, 0]))
+            dc = (c @ np.linalg.solve(np.eye(a.shape[0]) - a, b) + d).item()
+            scale = self.dc_gain(j, gains.kv[j]) / dc
+            filters.append((a, b[:, 0], scale * c[0], scale * d[0, 0]))
         self.fa = np.stack([f[0] for f in filters])
         self.fb = np.stack([f[1] for f in filters])
         self.fc = np.stack([f[2] for f in filters])
         self.fd = np.array([f[3] for f in filters])
         self.size = 2 + self.fa.shape[1]
+
+    def dc_gain(self, j: int, kv: float) -> float:
+        """Ψ(1) for which q = 0 is the equilibrium under a constant disturbance: with ν = 1 held,
+        solve the observer's fixed point x̂ = M x̂ + N + L r, r = −H x̂ − h, then ν = −K_v v̂ + Ψ(1) r."""
+        o = self.observer
+        system = np.zeros((3, 3))
+        system[:2, :2] = np.eye(2) - o.m[j]
+        system[:2, 2] = -o.l[j]
+        system[2, :2] = o.h[j]
+        system[2, 2] = 1.0
+        v_hat, r = np.linalg.solve(system, np.array([o.n[j][0], o.n[j][1], -o.h_nu[j]]))[1:]
+        return (1.0 + kv * v_hat) / r
 
     def initial(self, q0, observer_q0):
         state = np.zeros((q0.size, self.size))

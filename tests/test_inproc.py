@@ -1,0 +1,69 @@
+"""The in-process run: the paper's comparisons, as `ctm run --inproc` prints them."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from common.loop import run_inproc
+from common.metrics import evaluate
+from common.scenario import load_scenario
+from ctm.cli import app
+
+runner = CliRunner()
+KEYS = {"method", "steps", "rms_tracking_error", "steady_state_error", "rms_velocity_estimation_error"}
+
+
+def run_json(*args: str) -> dict:
+    result = runner.invoke(app, ["run", *args, "--inproc", "--json"])
+    assert result.exit_code == 0, result.output
+    return json.loads(result.stdout)
+
+
+def test_json_has_the_documented_keys_per_joint():
+    result = run_json("paper-2link", "--set", "duration=0.5")
+    assert KEYS <= set(result) and result["steps"] == 500
+    assert all(len(result[k]) == 2 for k in KEYS - {"method", "steps"})
+
+
+def test_table_output_names_the_metrics():
+    result = runner.invoke(app, ["run", "paper-2link", "--inproc", "--set", "duration=0.3"])
+    assert result.exit_code == 0
+    assert "RMS velocity-estimation error [rad/s]" in result.stdout
+
+
+def test_paper_2link_pm_estimates_velocity_better_than_ob_on_both_joints():
+    pm = run_json("paper-2link", "--method", "PM")["rms_velocity_estimation_error"]
+    ob = run_json("paper-2link", "--method", "OB")["rms_velocity_estimation_error"]
+    assert all(p < o for p, o in zip(pm, ob)), (pm, ob)
+
+
+def test_paper_panda6_pm_has_the_lowest_tracking_errors_on_every_joint():
+    results = {m: run_json("paper-panda6", "--method", m) for m in ("PM", "CV", "OB")}
+    for metric in ("rms_tracking_error", "steady_state_error"):
+        pm = np.array(results["PM"][metric])
+        for other in ("CV", "OB"):
+            assert np.all(pm < np.array(results[other][metric])), (metric, other, results)
+
+
+@pytest.mark.parametrize("method", ["CV", "FD", "OB", "CDL", "PM"])
+def test_every_method_tracks_the_reference(method):
+    result = evaluate(run_inproc(load_scenario("paper-2link", [f"control.method={method}", "disturbance.kind=none",
+                                                               "initial.observer=measured", "duration=3"])))
+    assert max(result["steady_state_error"]) < 0.01
+
+
+def test_runs_are_deterministic():
+    scenario = load_scenario("paper-panda6", ["duration=0.3", "control.method=CV"])
+    a, b = run_inproc(scenario), run_inproc(scenario)
+    np.testing.assert_array_equal(a.q, b.q)
+    np.testing.assert_array_equal(a.dq_hat, b.dq_hat)
+
+
+def test_one_sample_delay_runs_and_costs_accuracy():
+    base = ["duration=2", "disturbance.kind=none", "initial.observer=measured"]
+    none = evaluate(run_inproc(load_scenario("paper-2link", base)))
+    late = evaluate(run_inproc(load_scenario("paper-2link", base + ["clock.delay=1"])))
+    assert max(late["rms_tracking_error"]) < 0.05
+    assert late["rms_tracking_error"] != none["rms_tracking_error"]

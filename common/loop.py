@@ -13,7 +13,7 @@ from collections import deque
 import numpy as np
 
 from common.messages import State, Telemetry, Torque, Truth
-from common.scenario import Scenario
+from common.scenario import Scenario, per_joint
 from common.setup import (controller_of, disturbance_of, gateway_of, initial_q, plant_of, robot_of, sensors_of)
 from common.trace import Trace, TraceBuilder
 
@@ -26,11 +26,10 @@ class PlantSide:
         self.tau_d = disturbance_of(scenario, self.nominal.dof)
         self.encoder, self.tachometer = sensors_of(scenario, self.nominal.dof)
         self.gateway = gateway_of(scenario, self.nominal, initial_q(scenario, self.nominal))
-        self.damping = np.broadcast_to(np.asarray(scenario.gateway.safe_damping, float), (self.nominal.dof,))
+        self.damping = per_joint(scenario.gateway.safe_damping, self.nominal.dof, "gateway.safe_damping")
         self.k = 0
         self.steps = scenario.steps
         self.delay = scenario.delay
-        self.misses = 0
 
     @property
     def done(self) -> bool:

@@ -11,8 +11,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from common.trace import Trace
@@ -43,7 +41,3 @@ def evaluate(trace: Trace, steady_window: float | None = None) -> dict:
         p50, p99 = np.percentile(measured, [50, 99])
         result["rtt_us"] = {"p50": float(p50), "p99": float(p99), "max": float(measured.max())}
     return result
-
-
-def finite(values: list[float]) -> bool:
-    return all(math.isfinite(v) for v in values)

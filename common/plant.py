@@ -21,6 +21,10 @@ class Friction:
     def torque(self, dq: np.ndarray) -> np.ndarray:
         return -(self.viscous * dq + self.coulomb * np.tanh(dq / self.smoothing))
 
+    @property
+    def present(self) -> bool:
+        return bool(np.any(self.viscous) or np.any(self.coulomb))
+
 
 class RigidBodyPlant:
     """State (q, q̇) of the true robot, advanced one tick at a time."""
@@ -36,9 +40,12 @@ class RigidBodyPlant:
         self.dq = np.array(dq0, dtype=float)
         self.period = period
         self.substeps = substeps
+        self.has_friction = friction.present  # skipped on the 1 kHz path when absent
 
     def _derivative(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return dq, self.robot.forward_dynamics(q, dq, tau + self.friction.torque(dq))
+        if self.has_friction:
+            tau = tau + self.friction.torque(dq)
+        return dq, self.robot.forward_dynamics(q, dq, tau)
 
     def advance(self, tau: np.ndarray) -> None:
         """Integrate [t, t + T) with the joint torque `tau` (commanded plus external) held."""

@@ -94,6 +94,7 @@ class Robot:
 
     def __post_init__(self) -> None:
         self.data = self.model.createData()
+        self._lower = np.tril_indices(self.model.nv, -1)
 
     @property
     def dof(self) -> int:
@@ -109,8 +110,9 @@ class Robot:
 
     def mass(self, q: np.ndarray) -> np.ndarray:
         """M(q), symmetric (CRBA fills only the upper triangle)."""
-        m = pin.crba(self.model, self.data, q)
-        return np.triu(m) + np.triu(m, 1).T
+        m = pin.crba(self.model, self.data, q).copy()
+        m[self._lower] = m.T[self._lower]
+        return m
 
     def nonlinear(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """V(q, v) + G(q): Coriolis, centrifugal and gravity torques."""

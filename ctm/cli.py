@@ -158,5 +158,13 @@ def schema(
     console.print(f"wrote {len(schemas)} schemas to {out} (schema hash {SCHEMA_HASH})")
 
 
+# Logs, reports, the paper's reproduction and campaigns (issue 4).
+from ctm import campaign as _campaign, evaluate as _evaluate, report as _report  # noqa: E402
+
+app.command("evaluate")(_evaluate.command)
+app.command("report")(_report.command)
+app.command("campaign")(_campaign.command)
+
+
 if __name__ == "__main__":
     app()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
@@ -26,6 +27,9 @@ from common.trace import Trace, TraceBuilder
 RUN_METADATA = "ctm.run"
 COUNTS_METADATA = "ctm.counts"
 PACKAGES = ("ctm", "eclipse-zenoh", "pin", "numpy", "msgspec", "mcap", "mujoco")
+# What the mcap readers raise on a cut-off file: a short read surfaces as struct.error, a footer
+# offset past the end as OSError, a garbled length as McapError.
+READ_ERRORS = (McapError, EOFError, ValueError, struct.error, OSError)
 
 
 class LogError(ValueError):
@@ -109,9 +113,9 @@ def read_log(path: Path) -> Log:
             raise LogError(f"{path}: not an MCAP file")
     try:
         return _read(path, seeking=True)
-    except (McapError, EOFError, ValueError, KeyError, msgspec.DecodeError) as err:
-        if isinstance(err, LogError):
-            raise
+    except LogError:
+        raise
+    except READ_ERRORS:
         return _read(path, seeking=False)
 
 
@@ -122,7 +126,7 @@ def _read(path: Path, *, seeking: bool) -> Log:
     builder: TraceBuilder | None = None
     counts = {kind: 0 for kind in MESSAGES}
     pending: list[tuple[str, msgspec.Struct]] = []
-    truncated_at = ""
+    truncated = False
     with open(path, "rb") as f:
         reader = make_reader(f) if seeking else NonSeekingReader(f)
         if seeking:
@@ -138,16 +142,21 @@ def _read(path: Path, *, seeking: bool) -> Log:
                 kind, decoder = decoders[channel.topic]
                 pending.append((kind, decoder.decode(message.data)))
                 counts[kind] += 1
-        except (McapError, EOFError, ValueError) as err:
+        except READ_ERRORS:
             if seeking:
                 raise
-            truncated_at = f"{type(err).__name__}: {err}"
+            truncated = True
         if not seeking and not metadata:
             f.seek(0)
             metadata = _stream_metadata(f)
     if "scenario" not in metadata:
+        if truncated:
+            raise LogError(f"{path}: MCAP truncated before its {RUN_METADATA} metadata: nothing to evaluate")
         raise LogError(f"{path}: an MCAP, but not a ctm run log (no {RUN_METADATA} metadata)")
-    scenario = from_json(metadata["scenario"])
+    try:
+        scenario = from_json(metadata["scenario"])
+    except msgspec.DecodeError as err:
+        raise LogError(f"{path}: the scenario in its {RUN_METADATA} metadata does not decode: {err}") from None
     builder = TraceBuilder(scenario)
     for kind, message in pending:
         if kind == "event":
@@ -174,6 +183,6 @@ def _stream_metadata(f: BinaryIO) -> dict[str, str]:
         for record in StreamReader(f, skip_magic=False).records:
             if isinstance(record, Metadata) and record.name == RUN_METADATA:
                 return dict(record.metadata)
-    except (McapError, EOFError, ValueError):
+    except READ_ERRORS:
         pass
     return {}

@@ -1,0 +1,404 @@
+"""`ctm campaign`: a grid over scenario fields times seeds, run in parallel, resumable.
+
+A campaign file (TOML):
+
+    base = "paper-2link"                 # a built-in scenario, or a TOML path beside this file
+    description = "…"
+    seeds = [0, 1, 2, 3]                 # or a count; each goes to disturbance.seed and sensors.seed
+    [set]                                # fixed overrides of the base, as `ctm run --set`
+    "disturbance.start" = 3.0
+    [grid]                               # dotted scenario paths → the values to run
+    "control.method" = ["OB", "PM"]
+    "disturbance.kind" = ["none", "constant", "step", "sinusoids", "noise"]
+    [[plot]]                             # a metric against a grid axis, a line per `series` cell
+    metric = "rms_velocity_estimation_error"
+    x = "disturbance.kind"
+    series = ["control.method"]          # default: every other grid axis
+
+Each run is named by its grid values and a hash of its whole scenario, so rerunning the same
+command finds the runs that are done (their MCAP is complete) and runs only the rest.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import importlib.resources
+import itertools
+import json
+import os
+import re
+import signal
+import time
+import tomllib
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Annotated, Callable, Optional, Sequence
+
+import msgspec
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from common.loop import ControllerSide, DelayLine, PlantSide
+from common.metrics import evaluate
+from common.scenario import Scenario, ScenarioError, load_scenario, to_json
+from common.statistics import dotted, flatten, group, joint_column, spread
+from ctm.log import LogError, LogWriter, read_log
+from ctm.tables import ROWS
+
+PER_JOINT_METRICS = tuple(key for key, _ in ROWS)
+
+
+class CampaignError(ValueError):
+    """A campaign file that cannot be run, naming the field that is wrong."""
+
+
+class Plot(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, frozen=True):
+    metric: str
+    x: str
+    series: list[str] | None = None
+
+
+class CampaignFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, frozen=True):
+    base: str
+    description: str = ""
+    seeds: int | list[int] | None = None
+    set: dict[str, object] = {}
+    grid: dict[str, object] = {}
+    plot: list[Plot] = []
+
+
+@dataclass(frozen=True)
+class Run:
+    run_id: str
+    values: dict[str, object]  # grid path → value, and "seed" when the campaign has seeds
+    overrides: tuple[str, ...]  # `ctm run --set` assignments that make this run from the base
+    scenario: Scenario
+
+
+@dataclass(frozen=True)
+class Campaign:
+    name: str
+    description: str
+    source: str
+    axes: dict[str, list]  # grid path → values, in file order
+    seeded: bool
+    plots: tuple[Plot, ...]
+    runs: tuple[Run, ...]
+
+    @property
+    def columns(self) -> list[str]:
+        return [*self.axes, *(["seed"] if self.seeded else [])]
+
+
+# ---------------------------------------------------------------------------------------- plan
+
+def builtin_campaigns() -> list[str]:
+    files = importlib.resources.files("scenarios").joinpath("campaigns")
+    return sorted(p.name.removesuffix(".toml") for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def read_campaign_text(source: str) -> tuple[str, str, Path | None]:
+    """(name, TOML text, directory for relative paths) of a campaign file or a built-in one."""
+    path = Path(source)
+    if path.is_file():
+        return path.stem, path.read_text(), path.parent
+    if source in builtin_campaigns():
+        return source, importlib.resources.files("scenarios").joinpath(f"campaigns/{source}.toml").read_text(), None
+    raise CampaignError(f"{source}: no such campaign file (built-ins: {', '.join(builtin_campaigns())})")
+
+
+def assignment(path: str, value: object) -> str:
+    """`path=value` as `ctm run --set` reads it: JSON literals are valid TOML values."""
+    return f"{path}={json.dumps(value)}"
+
+
+def run_id_of(values: dict[str, object], scenario: Scenario) -> str:
+    """Readable grid values, then a hash of the whole scenario: an edited campaign gets new runs."""
+    slug = "_".join(re.sub(r"[^A-Za-z0-9.,+-]+", "", str(v).replace(" ", "")) for v in values.values())
+    digest = hashlib.sha1(to_json(scenario)).hexdigest()[:8]
+    return f"{slug[:60] or 'run'}-{digest}"
+
+
+def seed_list(seeds: int | list[int] | None) -> list[int] | None:
+    if isinstance(seeds, int):
+        if seeds < 1:
+            raise CampaignError(f"seeds: expected a count ≥ 1 or a list of seeds, got {seeds}")
+        return list(range(seeds))
+    if seeds is not None and not seeds:
+        raise CampaignError("seeds: the list is empty")
+    return seeds
+
+
+def load_campaign(source: str, seeds: int | list[int] | None = None) -> Campaign:
+    """Parse and check a campaign; `seeds` replaces the file's seeds. Every run's scenario is built
+    here, so a bad path or value fails before anything runs, naming the field."""
+    name, text, folder = read_campaign_text(source)
+    try:
+        spec = msgspec.convert(tomllib.loads(text), CampaignFile)
+    except (tomllib.TOMLDecodeError, msgspec.ValidationError) as err:
+        raise CampaignError(f"{source}: {err}") from None
+    base = str(folder / spec.base) if folder is not None and spec.base.endswith(".toml") else spec.base
+    axes = dotted(spec.grid)
+    for path, values in axes.items():
+        if not isinstance(values, list) or not values:
+            raise CampaignError(f"{source}: grid.{path}: expected a non-empty list of values, got {values!r}")
+    fixed = [assignment(p, v) for p, v in dotted(spec.set).items()]
+    chosen = seed_list(spec.seeds if seeds is None else seeds)
+    campaign_axes = {**axes, **({"seed": chosen} if chosen else {})}
+    for plot in spec.plot:
+        check_plot(plot, axes, source)
+    runs = tuple(plan_run(base, fixed, dict(zip(campaign_axes, combo)), source)
+                 for combo in itertools.product(*campaign_axes.values()))
+    return Campaign(name, spec.description, source, axes, bool(chosen), tuple(spec.plot), runs)
+
+
+def plan_run(base: str, fixed: list[str], values: dict[str, object], source: str) -> Run:
+    sets = [assignment(p, v) for p, v in values.items() if p != "seed"]
+    if "seed" in values:
+        sets += [assignment("disturbance.seed", values["seed"]), assignment("sensors.seed", values["seed"])]
+    overrides = (*fixed, *sets)
+    try:
+        scenario = load_scenario(base, overrides)
+    except ScenarioError as err:
+        where = ", ".join(f"grid.{p} = {v!r}" for p, v in values.items() if p != "seed") or "set"
+        raise CampaignError(f"{source}: {where}: {err}") from None
+    return Run(run_id_of(values, scenario), values, overrides, scenario)
+
+
+def check_plot(plot: Plot, axes: dict[str, list], source: str) -> None:
+    if plot.metric not in PER_JOINT_METRICS:
+        raise CampaignError(f"{source}: plot.metric: {plot.metric!r} is not one of {', '.join(PER_JOINT_METRICS)}")
+    for key, paths in (("x", [plot.x]), ("series", plot.series or [])):
+        for path in paths:
+            if path not in axes:
+                raise CampaignError(f"{source}: plot.{key}: {path!r} is not a grid axis ({', '.join(axes)})")
+
+
+# ------------------------------------------------------------------------------------- execute
+
+def mcap_path(out_dir: Path, run_id: str) -> Path:
+    return out_dir / f"{run_id}.mcap"
+
+
+def record_inproc(scenario: Scenario, path: Path, run_id: str) -> Path:
+    """Plant and controller in this process (as `run_inproc`), every message into an MCAP."""
+    plant, controller, line = PlantSide(scenario), ControllerSide(scenario), DelayLine(scenario.delay)
+    writer = LogWriter(path, scenario, run_id)  # after the checks: a rejected scenario leaves no file
+    while not plant.done:
+        state = plant.observe()
+        stamp = round(state.t * 1e9)  # lockstep has no wall clock: log time is simulated time
+        torque, telemetry = controller.step(state)
+        truth, _ = plant.apply(line.push(torque))
+        for kind, message in (("state", state), ("torque", torque), ("telemetry", telemetry), ("truth", truth)):
+            writer.write(kind, message, stamp)
+    writer.close()
+    return path
+
+
+def execute_inproc(scenario: Scenario, out_dir: Path, run_id: str) -> dict:
+    path = record_inproc(scenario, mcap_path(out_dir, run_id), run_id)
+    return evaluate(read_log(path).trace) | {"mcap": str(path)}
+
+
+def execute_zenoh(scenario: Scenario, out_dir: Path, run_id: str) -> dict:
+    from ctm.launch import run_distributed
+
+    return run_distributed(scenario, out_dir, progress=False, run_id=run_id)
+
+
+Execute = Callable[[Scenario, Path, str], dict]
+BACKENDS: dict[str, Execute] = {"zenoh": execute_zenoh, "inproc": execute_inproc}
+
+
+def default_workers(backend: str) -> int:
+    """Runs at a time that the machine sustains: a distributed run is three busy processes, so
+    on two cores two runs at once already share the cores (measured: see the README)."""
+    cores = os.cpu_count() or 1
+    return max(1, cores if backend == "inproc" else cores - 1)
+
+
+@dataclass
+class Outcome:
+    run: Run
+    status: str  # "done", "reused", "failed" or "not run"
+    result: dict | None = None
+    error: str = ""
+    seconds: float = 0.0
+
+
+def attempt(backend: str, scenario: Scenario, out_dir: Path, run_id: str) -> tuple[dict | None, str, float]:
+    """One run in a worker process: its metrics, or the error that stopped it (never raises)."""
+    start = time.monotonic()
+    try:
+        return BACKENDS[backend](scenario, out_dir, run_id), "", time.monotonic() - start
+    except Exception as err:  # a failed run is recorded, the campaign goes on
+        return None, one_line(err), time.monotonic() - start
+
+
+def one_line(err: BaseException) -> str:
+    """An error as one CSV- and table-friendly line (stability reports span several)."""
+    return " ".join(f"{type(err).__name__}: {err}".split())
+
+
+def reuse(run: Run, out_dir: Path) -> Outcome | None:
+    """The outcome of a run whose MCAP is already complete, evaluated from that MCAP."""
+    path = mcap_path(out_dir, run.run_id)
+    if not path.is_file():
+        return None
+    try:
+        log = read_log(path)
+    except LogError:
+        return None
+    return Outcome(run, "reused", evaluate(log.trace) | {"mcap": str(path)}) if log.complete else None
+
+
+def progress_bar(console: Console) -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TextColumn("running {task.fields[running]} · failed {task.fields[failed]}"),
+                    TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=console)
+
+
+def execute_all(runs: Sequence[Run], out_dir: Path, workers: int, backend: str = "zenoh",
+                console: Console | None = None) -> list[Outcome]:
+    """Every run not yet complete in `out_dir`, `workers` at a time; outcomes in the order of `runs`.
+
+    On Ctrl-C (or SIGTERM) the runs not started are left as "not run" and the outcomes so far are
+    returned, so that the caller can still write what is done."""
+    unique = list({run.run_id: run for run in runs}.values())  # studies may share a run
+    outcomes = {o.run.run_id: o for o in (reuse(run, out_dir) for run in unique) if o is not None}
+    todo = [run for run in unique if run.run_id not in outcomes]
+    console = console or Console(stderr=True)
+    with progress_bar(console) as bar, ProcessPoolExecutor(max(1, workers), mp_context=get_context("spawn")) as pool:
+        task = bar.add_task(f"{len(todo)} runs ({len(outcomes)} reused)", total=len(todo), running=0, failed=0)
+        pending: dict[Future, Run] = {}
+        queue = iter(todo)
+        try:
+            while True:
+                # Only `workers` runs are submitted at a time, so "running" is exact.
+                for run in itertools.islice(queue, max(1, workers) - len(pending)):
+                    pending[pool.submit(attempt, backend, run.scenario, out_dir, run.run_id)] = run
+                if not pending:
+                    break
+                bar.update(task, running=len(pending))
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    run = pending.pop(future)
+                    outcomes[run.run_id] = finish(run, future)
+                failed = sum(o.status == "failed" for o in outcomes.values())
+                bar.update(task, advance=len(finished), running=len(pending), failed=failed)
+        except KeyboardInterrupt:
+            console.print(f"[yellow]interrupted:[/yellow] {len(pending)} runs stopped, the rest not started")
+            pool.shutdown(wait=False, cancel_futures=True)
+    return [outcomes.get(run.run_id, Outcome(run, "not run")) for run in runs]
+
+
+def finish(run: Run, future: Future) -> Outcome:
+    try:
+        result, error, seconds = future.result()
+    except Exception as err:  # the worker process itself died (BrokenProcessPool)
+        return Outcome(run, "failed", error=one_line(err))
+    return Outcome(run, "done" if result else "failed", result, error, seconds)
+
+
+# -------------------------------------------------------------------------------------- results
+
+def rows_of(campaign: Campaign, outcomes: Sequence[Outcome]) -> list[dict]:
+    """One flat row per run: id, status, grid values, then every metric per joint."""
+    return [{"run_id": o.run.run_id, "status": o.status, "error": o.error, "seconds": round(o.seconds, 2),
+             **{c: o.run.values[c] for c in campaign.columns}, **flatten(o.result or {})} for o in outcomes]
+
+
+def write_csv(rows: Sequence[dict], path: Path) -> Path:
+    columns = list(dict.fromkeys(key for row in rows for key in row))
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, columns, restval="")
+        writer.writeheader()
+        # Lists (per-joint grid values) as JSON, so that the cell reads back as what was set.
+        writer.writerows({k: json.dumps(v) if isinstance(v, list) else v for k, v in row.items()} for row in rows)
+    return path
+
+
+def summary_tables(campaign: Campaign, rows: Sequence[dict]) -> list[tuple[str, list[str], list[list[str]]]]:
+    """Per metric, a row per grid cell: mean ± std over its seeds, per joint."""
+    ok = [r for r in rows if r["status"] in ("done", "reused")]
+    if not ok:
+        return []
+    cells = group(ok, list(campaign.axes))
+    tables = []
+    for metric, title in ROWS:
+        joints = sum(1 for key in ok[0] if key.startswith(f"{metric}.j"))
+        if joints == 0:
+            continue
+        header = [*campaign.axes, "runs", *(f"joint {j + 1}" for j in range(joints))]
+        body = [[*map(str, cell), str(len(members)),
+                 *(str(spread(r.get(joint_column(metric, j)) for r in members)) for j in range(joints))]
+                for cell, members in cells.items()]
+        tables.append((title, header, body))
+    return tables
+
+
+def write_summary(campaign: Campaign, rows: Sequence[dict], out: Path, figures: Sequence[Path]) -> Path:
+    from ctm.report import markdown_table
+
+    counts = {s: sum(r["status"] == s for r in rows) for s in ("done", "reused", "failed", "not run")}
+    lines = [f"# Campaign {campaign.name}\n", campaign.description + "\n" if campaign.description else "",
+             f"{len(rows)} runs: " + ", ".join(f"{n} {s}" for s, n in counts.items() if n) + ". "
+             "Cells show mean ± sample standard deviation over the seeds.\n"]
+    for title, header, body in summary_tables(campaign, rows):
+        lines += [f"## {title}\n", markdown_table(header, body)]
+    lines += [f"![{f.stem}]({f.name})\n" for f in figures]
+    failures = [r for r in rows if r["status"] in ("failed", "not run")]
+    if failures:
+        lines += ["## Failures\n", markdown_table(["run", "status", "error"],
+                                                  [[r["run_id"], r["status"], r["error"]] for r in failures])]
+    path = out / "summary.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def write_results(campaign: Campaign, outcomes: Sequence[Outcome], out: Path) -> list[Path]:
+    from ctm.report import plot_metric
+
+    rows = rows_of(campaign, outcomes)
+    ok = [r for r in rows if r["status"] in ("done", "reused")]
+    figures = []
+    for plot in campaign.plots if ok else ():
+        series = plot.series if plot.series is not None else [a for a in campaign.axes if a != plot.x]
+        name = f"{plot.metric}-vs-{plot.x.rsplit('.', 1)[-1]}.png"
+        figures.append(plot_metric(ok, plot.metric, plot.x, series, out / name))
+    return [write_csv(rows, out / "results.csv"), write_summary(campaign, rows, out, figures), *figures]
+
+
+def run_campaign(campaign: Campaign, out: Path, workers: int, backend: str = "zenoh") -> list[Outcome]:
+    outcomes = execute_all(campaign.runs, out / "runs", workers, backend)
+    write_results(campaign, outcomes, out)
+    return outcomes
+
+
+def command(
+    campaign_file: Annotated[str, typer.Argument(help="campaign TOML, or the name of a built-in campaign",
+                                                 show_default=False)],
+    workers: Annotated[Optional[int], typer.Option(help="runs at a time [default: what the machine sustains]")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="results directory [default: campaigns/<name>]")] = None,
+    inproc: Annotated[bool, typer.Option("--inproc", help="plant and controller in one process, no Zenoh")] = False,
+) -> None:
+    """Run a grid of scenarios times seeds in parallel; rerun to resume. Exits 1 if any run failed."""
+    err = Console(stderr=True)
+    try:
+        campaign = load_campaign(campaign_file)
+    except CampaignError as error:
+        err.print(f"[red]error:[/red] {escape(str(error))}", highlight=False, soft_wrap=True)
+        raise typer.Exit(2)
+    backend = "inproc" if inproc else "zenoh"
+    out = out or Path("campaigns") / campaign.name
+    # SIGTERM stops a campaign as Ctrl-C does: what is done is written, the rest resumes later.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    outcomes = run_campaign(campaign, out, workers or default_workers(backend), backend)
+    counts = {s: sum(o.status == s for o in outcomes) for s in ("done", "reused", "failed", "not run")}
+    err.print(f"{campaign.name}: " + ", ".join(f"{n} {s}" for s, n in counts.items()) + f" → {out}/summary.md")
+    raise typer.Exit(130 if counts["not run"] else 1 if counts["failed"] else 0)

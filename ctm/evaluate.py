@@ -1,0 +1,98 @@
+"""`ctm evaluate`: a run's metrics from its MCAP alone, with the same keys as `ctm run --json`."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from common.metrics import evaluate
+from ctm.log import Log, LogError, read_log
+from ctm.tables import ROWS
+
+TIMING = (("deadline_misses", "misses"), ("rtt_us.p50", "RTT p50 [µs]"), ("rtt_us.p99", "RTT p99 [µs]"),
+          ("rtt_us.max", "RTT max [µs]"))
+
+
+def evaluate_log(path: Path, steady_window: float | None = None) -> tuple[dict, Log]:
+    """The metrics of the run in `path` (plus "mcap", and "warning" when it is truncated)."""
+    log = read_log(path)
+    result = evaluate(log.trace, steady_window) | {"mcap": str(path)}
+    if not log.complete:
+        result["warning"] = log.warning
+    return result, log
+
+
+def fmt(value: object) -> str:
+    if isinstance(value, float):
+        return "—" if math.isnan(value) else f"{value:.4f}"
+    return "—" if value is None else str(value)
+
+
+Table_ = tuple[str, list[str], list[list[str]]]  # title, header, rows
+
+
+def metric_tables(results: list[dict], labels: list[str]) -> list[Table_]:
+    """One table per metric, as the paper's Tables III and IV: a row per run, a column per joint."""
+    joints = max(len(r["rms_tracking_error"]) for r in results)
+    header = ["run", "method", *(f"joint {j + 1}" for j in range(joints))]
+    tables = []
+    for key, title in ROWS:
+        rows = [[label, r["method"], *map(fmt, r[key])] for r, label in zip(results, labels) if r.get(key) is not None]
+        if rows:
+            tables.append((title, header, rows))
+    if any(r.get("mode") == "realtime" or r.get("deadline_misses") for r in results):
+        rows = [[label, r["method"], *(fmt(timing_value(r, key)) for key, _ in TIMING)] for r, label in zip(results, labels)]
+        tables.append(("timing", ["run", "method", *(name for _, name in TIMING)], rows))
+    return tables
+
+
+def timing_value(result: dict, dotted_key: str) -> object:
+    head, _, tail = dotted_key.partition(".")
+    value = result.get(head)
+    return value.get(tail) if tail and isinstance(value, dict) else value
+
+
+def rich_table(title: str, header: list[str], rows: list[list[str]]) -> Table:
+    table = Table(title=escape(title), min_width=len(title) + 4)  # a title that does not wrap
+    for i, name in enumerate(header):
+        table.add_column(escape(name), justify="left" if i < 2 else "right")
+    for row in rows:
+        table.add_row(*map(escape, row))
+    return table
+
+
+def command(
+    logs: Annotated[list[Path], typer.Argument(help="MCAP logs written by a run", show_default=False)],
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object per log, one per line")] = False,
+    steady_window: Annotated[Optional[float], typer.Option(
+        help="steady-state window [s]; default: the scenario's steady_window")] = None,
+) -> None:
+    """Compute a run's metrics from its MCAP alone. Exits 2 if any file is not a ctm log."""
+    err = Console(stderr=True)
+    results, failed = [], False
+    for path in logs:
+        try:
+            result, _ = evaluate_log(path, steady_window)
+        except LogError as error:
+            err.print(f"[red]error:[/red] {escape(str(error))}", highlight=False, soft_wrap=True)
+            failed = True
+            continue
+        if "warning" in result:
+            err.print(f"[yellow]warning:[/yellow] {escape(result['warning'])}", highlight=False, soft_wrap=True)
+        results.append(result)
+    if as_json or len(results) == 1:
+        from ctm.cli import show  # cli imports this module: import at call time
+
+        for result in results:
+            show(result, as_json)
+    elif results:
+        out = Console()
+        for table in metric_tables(results, [Path(r["mcap"]).stem for r in results]):
+            out.print(rich_table(*table))
+    raise typer.Exit(2 if failed else 0)

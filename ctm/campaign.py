@@ -364,6 +364,7 @@ def write_summary(campaign: Campaign, rows: Sequence[dict], out: Path, figures: 
 def write_results(campaign: Campaign, outcomes: Sequence[Outcome], out: Path) -> list[Path]:
     from ctm.report import plot_metric
 
+    out.mkdir(parents=True, exist_ok=True)
     rows = rows_of(campaign, outcomes)
     ok = [r for r in rows if r["status"] in ("done", "reused")]
     figures = []

@@ -7,6 +7,7 @@ joint, the runs overlaid and labelled by method (and by whatever else differs be
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Callable, Sequence
@@ -127,8 +128,9 @@ def plot_metric(rows: Sequence[dict], metric: str, x: str, series: Sequence[str]
     numeric = all(isinstance(v[0], (int, float)) and not isinstance(v[0], bool) for v in xs)
     positions = [v[0] for v in xs] if numeric else list(range(len(xs)))
     cells = group(rows, series)
-    ylabel = METRIC_LABELS.get(metric, metric)
-    fig, axes = subplot_grid(joints, title or f"{ylabel} against {x}", x, ylabel)
+    label = METRIC_LABELS.get(metric, metric)
+    unit = label[label.rfind("["):] if "[" in label else label  # the title names the metric
+    fig, axes = subplot_grid(joints, title or f"{label} against {x}", x, unit)
     width = 0.0 if numeric else 0.6 / max(len(cells), 1)  # side by side at a category
     for i, (cell, members) in enumerate(cells.items()):
         by_x = group(members, [x])
@@ -159,12 +161,12 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> s
     return "\n".join("| " + " | ".join(map(cell, line)) + " |" for line in lines) + "\n"
 
 
+NUMBER = re.compile(r"\**[+\-−]?[\d.]+(e[+-]?\d+)?( ± [\d.]+)?( %)?\**|—|")
+
+
 def _is_number(value: object) -> bool:
-    try:
-        float(str(value).split(" ± ")[0])
-        return True
-    except ValueError:
-        return str(value) in ("—", "")
+    """Figures as the tables print them: 0.1234, 0.1 ± 0.02, **−12 %**, or — for none."""
+    return NUMBER.fullmatch(str(value)) is not None
 
 
 def metrics_markdown(results: Sequence[dict], labels: Sequence[str]) -> str:

@@ -32,7 +32,7 @@ import signal
 import time
 import tomllib
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Annotated, Callable, Optional, Sequence
@@ -44,10 +44,10 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from common.loop import ControllerSide, DelayLine, PlantSide
-from common.metrics import evaluate
 from common.scenario import Scenario, ScenarioError, load_scenario, to_json
 from common.statistics import dotted, flatten, group, joint_column, spread
-from ctm.log import LogError, LogWriter, read_log
+from ctm.evaluate import evaluate_log
+from ctm.log import LogError, LogWriter
 from ctm.tables import ROWS
 
 PER_JOINT_METRICS = tuple(key for key, _ in ROWS)
@@ -201,8 +201,8 @@ def record_inproc(scenario: Scenario, path: Path, run_id: str) -> Path:
 
 
 def execute_inproc(scenario: Scenario, out_dir: Path, run_id: str) -> dict:
-    path = record_inproc(scenario, mcap_path(out_dir, run_id), run_id)
-    return evaluate(read_log(path).trace) | {"mcap": str(path)}
+    result, _ = evaluate_log(record_inproc(scenario, mcap_path(out_dir, run_id), run_id))
+    return result
 
 
 def execute_zenoh(scenario: Scenario, out_dir: Path, run_id: str) -> dict:
@@ -251,10 +251,10 @@ def reuse(run: Run, out_dir: Path) -> Outcome | None:
     if not path.is_file():
         return None
     try:
-        log = read_log(path)
+        result, log = evaluate_log(path)
     except LogError:
         return None
-    return Outcome(run, "reused", evaluate(log.trace) | {"mcap": str(path)}) if log.complete else None
+    return Outcome(run, "reused", result) if log.complete else None
 
 
 def progress_bar(console: Console) -> Progress:
@@ -267,33 +267,40 @@ def execute_all(runs: Sequence[Run], out_dir: Path, workers: int, backend: str =
                 console: Console | None = None) -> list[Outcome]:
     """Every run not yet complete in `out_dir`, `workers` at a time; outcomes in the order of `runs`.
 
-    On Ctrl-C (or SIGTERM) the runs not started are left as "not run" and the outcomes so far are
-    returned, so that the caller can still write what is done."""
+    On Ctrl-C (or SIGTERM) no further run starts, the running ones end, and the outcomes so far
+    are returned with the rest "not run", so that the caller still writes what is done."""
     unique = list({run.run_id: run for run in runs}.values())  # studies may share a run
-    outcomes = {o.run.run_id: o for o in (reuse(run, out_dir) for run in unique) if o is not None}
-    todo = [run for run in unique if run.run_id not in outcomes]
-    console = console or Console(stderr=True)
-    with progress_bar(console) as bar, ProcessPoolExecutor(max(1, workers), mp_context=get_context("spawn")) as pool:
+    workers = max(1, workers)
+    outcomes: dict[str, Outcome] = {}
+    with progress_bar(console or Console(stderr=True)) as bar:
+        checking = bar.add_task("checking existing logs", total=len(unique), running=0, failed=0)
+        for run in unique:
+            found = reuse(run, out_dir)
+            outcomes.update({run.run_id: found} if found else {})
+            bar.advance(checking)
+        todo = [run for run in unique if run.run_id not in outcomes]
         task = bar.add_task(f"{len(todo)} runs ({len(outcomes)} reused)", total=len(todo), running=0, failed=0)
-        pending: dict[Future, Run] = {}
-        queue = iter(todo)
-        try:
-            while True:
-                # Only `workers` runs are submitted at a time, so "running" is exact.
-                for run in itertools.islice(queue, max(1, workers) - len(pending)):
-                    pending[pool.submit(attempt, backend, run.scenario, out_dir, run.run_id)] = run
-                if not pending:
-                    break
-                bar.update(task, running=len(pending))
-                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for future in finished:
-                    run = pending.pop(future)
-                    outcomes[run.run_id] = finish(run, future)
-                failed = sum(o.status == "failed" for o in outcomes.values())
-                bar.update(task, advance=len(finished), running=len(pending), failed=failed)
-        except KeyboardInterrupt:
-            console.print(f"[yellow]interrupted:[/yellow] {len(pending)} runs stopped, the rest not started")
-            pool.shutdown(wait=False, cancel_futures=True)
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+            pending: dict[Future, Run] = {}
+            queue = iter(todo)
+            try:
+                while True:
+                    # Only `workers` runs are submitted at a time, so "running" is exact.
+                    for run in itertools.islice(queue, workers - len(pending)):
+                        pending[pool.submit(attempt, backend, run.scenario, out_dir, run.run_id)] = run
+                    if not pending:
+                        break
+                    bar.update(task, running=len(pending))
+                    finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for future in finished:
+                        run = pending.pop(future)
+                        outcomes[run.run_id] = finish(run, future)
+                    failed = sum(o.status == "failed" for o in outcomes.values())
+                    bar.update(task, advance=len(finished), running=len(pending), failed=failed)
+            except KeyboardInterrupt:
+                bar.console.print(f"[yellow]interrupted:[/yellow] the {len(pending)} running runs end, no other "
+                                  "starts; rerun the same command to resume")
+                pool.shutdown(wait=False, cancel_futures=True)
     return [outcomes.get(run.run_id, Outcome(run, "not run")) for run in runs]
 
 
@@ -348,7 +355,8 @@ def write_summary(campaign: Campaign, rows: Sequence[dict], out: Path, figures: 
     counts = {s: sum(r["status"] == s for r in rows) for s in ("done", "reused", "failed", "not run")}
     lines = [f"# Campaign {campaign.name}\n", campaign.description + "\n" if campaign.description else "",
              f"{len(rows)} runs: " + ", ".join(f"{n} {s}" for s, n in counts.items() if n) + ". "
-             "Cells show mean ± sample standard deviation over the seeds.\n"]
+             "Cells show mean ± sample standard deviation over the seeds. "
+             f"Rerunning `ctm campaign {campaign.source}` with the same --out runs only what is missing.\n"]
     for title, header, body in summary_tables(campaign, rows):
         lines += [f"## {title}\n", markdown_table(header, body)]
     lines += [f"![{f.stem}]({f.name})\n" for f in figures]

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
+from struct import error as StructError
 from typing import BinaryIO
 
 import msgspec
@@ -29,7 +29,7 @@ COUNTS_METADATA = "ctm.counts"
 PACKAGES = ("ctm", "eclipse-zenoh", "pin", "numpy", "msgspec", "mcap", "mujoco")
 # What the mcap readers raise on a cut-off file: a short read surfaces as struct.error, a footer
 # offset past the end as OSError, a garbled length as McapError.
-READ_ERRORS = (McapError, EOFError, ValueError, struct.error, OSError)
+READ_ERRORS = (McapError, EOFError, ValueError, StructError, OSError)
 
 
 class LogError(ValueError):

@@ -181,7 +181,7 @@ def write_reproduction(campaigns: dict[str, Campaign], outcomes: dict[str, list[
         "Figures in the paper's style: " + ", ".join(f"[{f.stem}]({f.name})" for f in figures(outcomes, out)) + ".\n",
         "## What the paper left out: disturbance families and seeds\n",
         campaigns["paper-disturbances"].description + "\n", family_text,
-        f"Plots and per-cell tables: [paper-disturbances/summary.md](paper-disturbances/summary.md).\n",
+        "Plots and per-cell tables: [paper-disturbances/summary.md](paper-disturbances/summary.md).\n",
         f"## Where PM loses ({len(losses)})\n", *(loss.line() for loss in losses), "",
     ]
     if failed:

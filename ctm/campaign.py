@@ -119,7 +119,8 @@ def assignment(path: str, value: object) -> str:
 
 def run_id_of(values: dict[str, object], scenario: Scenario) -> str:
     """Readable grid values, then a hash of the whole scenario: an edited campaign gets new runs."""
-    slug = "_".join(re.sub(r"[^A-Za-z0-9.,+-]+", "", str(v).replace(" ", "")) for v in values.values())
+    # A Zenoh key chunk allows letters, digits, "_", "." and "-": lists become 1.0-0.25.
+    slug = "_".join(re.sub(r"[^A-Za-z0-9.-]+", "", str(v).replace(", ", "-")) for v in values.values())
     digest = hashlib.sha1(to_json(scenario)).hexdigest()[:8]
     return f"{slug[:60] or 'run'}-{digest}"
 
@@ -215,11 +216,15 @@ Execute = Callable[[Scenario, Path, str], dict]
 BACKENDS: dict[str, Execute] = {"zenoh": execute_zenoh, "inproc": execute_inproc}
 
 
+# One lockstep run over Zenoh keeps ~1.3 cores busy (plant, controller, recorder; measured with
+# paper-2link). On 2 cores, 6 runs of 5 s took 41 s one at a time, 33 s two at a time, 35 s three.
+CORES_PER_DISTRIBUTED_RUN = 1.3
+
+
 def default_workers(backend: str) -> int:
-    """Runs at a time that the machine sustains: a distributed run is three busy processes, so
-    on two cores two runs at once already share the cores (measured: see the README)."""
+    """Runs at a time that the machine sustains: one per core in process, fewer over Zenoh."""
     cores = os.cpu_count() or 1
-    return max(1, cores if backend == "inproc" else cores - 1)
+    return max(1, cores if backend == "inproc" else round(cores / CORES_PER_DISTRIBUTED_RUN))
 
 
 @dataclass

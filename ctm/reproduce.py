@@ -87,11 +87,11 @@ def losses_at(where: str, metric: str, joint: int, pm: float, others: dict[str, 
     return [Loss(where, metric, joint, pm, better)] if better else []
 
 
-def percent(value: float) -> str:
-    """A reduction in percent; a loss (negative) in bold, so that it cannot be missed."""
+def percent(value: float, loss: bool) -> str:
+    """A reduction in percent; in bold where PM clearly loses (see `beats`), so that it cannot be missed."""
     if math.isnan(value):
         return "—"
-    return f"**{value:+.0f} %**" if value < 0 else f"{value:+.0f} %"
+    return f"**{value:+.0f} %**" if loss else f"{value:+.0f} %"
 
 
 def by_method(outcomes: Sequence[Outcome], metric: str) -> dict[str, list[float]]:
@@ -115,9 +115,11 @@ def paper_table(table: PaperTable, outcomes: Sequence[Outcome]) -> tuple[str, li
         for source, figures in (("paper", table.paper), ("ours", ours)):
             if "PM" in figures and other in figures:
                 pm, theirs = figures["PM"], figures[other]
-                # Negative either way means PM is worse, and is shown in bold.
-                rows.append([f"PM below {other}, {source}", *(percent(reduction(p, o)) for p, o in zip(pm, theirs))])
-                rows.append([f"{other} above PM, {source}", *(percent(-reduction(o, p)) for p, o in zip(pm, theirs))])
+                # Negative either way means PM is worse; bold where it is more than a tie.
+                rows.append([f"PM below {other}, {source}",
+                             *(percent(reduction(p, o), beats(o, p)) for p, o in zip(pm, theirs))])
+                rows.append([f"{other} above PM, {source}",
+                             *(percent(-reduction(o, p), beats(o, p)) for p, o in zip(pm, theirs))])
     for j, pm in enumerate(ours.get("PM", [])):
         losses += losses_at(table.title.split(" — ")[0], table.metric, j + 1, pm, {m: v[j] for m, v in ours.items()})
     return f"### {table.title}\n\n{markdown_table(header, rows)}", losses
@@ -142,7 +144,7 @@ def family_tables(outcomes: Sequence[Outcome]) -> tuple[str, list[Loss]]:
                 losses += found
                 beaten = ", ".join(f"**{m}**" for loss in found for m in loss.better) or "—"
                 rows.append([kind, str(j + 1), *(str(stats[m]) for m in methods),
-                             percent(reduction(pm, stats["OB"].mean)), beaten])
+                             percent(reduction(pm, stats["OB"].mean), beats(stats["OB"].mean, pm)), beaten])
         header = ["disturbance", "joint", *methods, "PM below OB", "beat PM"]
         text.append(f"### {METRIC_LABELS[metric]}, mean ± std over {seeds} seeds\n\n{markdown_table(header, rows)}")
     return "\n".join(text), losses

@@ -1,0 +1,62 @@
+"""Zenoh key expressions of a run, built in one place.
+
+Data of run `<run>` lives under `ctm/<run>/<kind>`. Each service announces itself with a
+liveliness token `ctm/alive/<service>/<run>/<schema hash>`: a peer built from other message
+definitions shows up with another hash and is refused with a message that says so, instead of
+failing later on a payload it cannot decode.
+"""
+
+from __future__ import annotations
+
+import re
+
+from common.messages import MESSAGES, SCHEMA_HASH
+
+ROOT = "ctm"
+ALIVE = "alive"
+SERVICES = ("plant", "controller", "recorder")
+_RUN_ID = re.compile(r"[A-Za-z0-9_.\-]+")
+
+
+class KeyExprError(ValueError):
+    """A run id or key that cannot be used."""
+
+
+def check_run_id(run: str) -> str:
+    """`run`, if it is one key chunk that cannot collide with the liveliness tree."""
+    if not _RUN_ID.fullmatch(run) or run == ALIVE:
+        raise KeyExprError(f"run id {run!r}: use letters, digits, '_', '.', '-' (and not {ALIVE!r})")
+    return run
+
+
+def data_key(run: str, kind: str) -> str:
+    if kind not in MESSAGES:
+        raise KeyExprError(f"unknown message kind {kind!r}: one of {', '.join(MESSAGES)}")
+    return f"{ROOT}/{check_run_id(run)}/{kind}"
+
+
+def data_keys(run: str) -> dict[str, str]:
+    """kind → key, for every message kind of the run."""
+    return {kind: data_key(run, kind) for kind in MESSAGES}
+
+
+def run_wildcard(run: str) -> str:
+    """Everything a run publishes (what the recorder subscribes to)."""
+    return f"{ROOT}/{check_run_id(run)}/**"
+
+
+def token_key(service: str, run: str, schema_hash: str = SCHEMA_HASH) -> str:
+    return f"{ROOT}/{ALIVE}/{service}/{check_run_id(run)}/{schema_hash}"
+
+
+def tokens_of_run(run: str) -> str:
+    """The liveliness tokens of every service of the run, whatever its schema hash."""
+    return f"{ROOT}/{ALIVE}/*/{check_run_id(run)}/*"
+
+
+def parse_token(key: str) -> tuple[str, str, str]:
+    """(service, run, schema hash) of a liveliness token key."""
+    parts = key.split("/")
+    if len(parts) != 5 or parts[:2] != [ROOT, ALIVE]:
+        raise KeyExprError(f"{key!r} is not a ctm liveliness token ({ROOT}/{ALIVE}/<service>/<run>/<hash>)")
+    return parts[2], parts[3], parts[4]

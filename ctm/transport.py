@@ -1,0 +1,209 @@
+"""Zenoh for every ctm service: the one place that builds configs, and the service's node.
+
+Config: a JSON5 file (`--config`, else the file named by `ZENOH_CONFIG`) or the embedded default,
+with `--connect` / `--listen` endpoints laid over it. The embedded default is a peer on loopback
+with multicast scouting off and an OS-chosen listening port, so a local run needs no router and
+two runs on one machine never fight over a port: the launcher gives the plant a free port to
+listen on, the others connect to it, and gossip through the plant completes the mesh (in peer
+mode a peer does not forward for others, so every pair needs its own link).
+
+Node: a service's session. Zenoh callbacks only push `(kind, payload, receive time)` into one
+queue; the service's own loop takes them out and does every put, so no Zenoh call ever runs
+inside a callback. Liveliness tokens of the run's services arrive in the same queue and keep
+`peers` up to date; a peer with another schema hash, a required peer that goes away, or SIGTERM
+ends the service's loop with an exception that carries the message to print.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import os
+import queue
+import signal
+import time
+from collections import deque
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator, Mapping, Sequence
+
+import msgspec
+import zenoh
+
+from common.keys import data_keys, parse_token, token_key, tokens_of_run
+from common.messages import CODECS, SCHEMA_HASH, Event
+
+EMBEDDED: dict = {
+    "mode": "peer",
+    "scouting": {"multicast": {"enabled": False}},  # gossip stays on: it completes the mesh
+    "transport": {"link": {"tx": {"lease": 1000}}},  # a hung peer's token goes within about a second
+    "listen": {"endpoints": ["tcp/127.0.0.1:0"]},
+    "connect": {
+        "endpoints": [],
+        # Services start together and the plant listens only after its imports: retry soon.
+        "retry": {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 1.5},
+    },
+}
+ALIVE = "alive"  # inbox tag of a liveliness change, beside the message kinds
+POLL_S = 0.2  # how often a blocked loop looks at the stop flag
+
+
+class PeerError(RuntimeError):
+    """The service cannot go on: a peer is missing, incompatible or gone. The text says which."""
+
+
+class Stopped(Exception):
+    """SIGTERM or SIGINT arrived; the service winds down cleanly."""
+
+
+def zenoh_config(connect: Sequence[str] = (), listen: Sequence[str] = (), file: Path | None = None,
+                 env: Mapping[str, str] = os.environ) -> zenoh.Config:
+    source = file or env.get("ZENOH_CONFIG")
+    config = zenoh.Config.from_file(str(source)) if source else zenoh.Config.from_json5(json.dumps(EMBEDDED))
+    if connect:
+        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return config
+
+
+def publisher_options(kind: str, mode: str) -> dict:
+    """Block rather than drop, always: the recorder's inbox is unbounded, so a put only blocks when
+    the transport itself is stuck, and then a dropped message would be lost to the log too. In
+    realtime the loop's own messages go first and unbatched."""
+    if mode == "realtime" and kind in ("state", "torque"):
+        return {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": zenoh.Priority.REAL_TIME,
+                "express": True}
+    return {"congestion_control": zenoh.CongestionControl.BLOCK}
+
+
+Received = tuple[str, bytes, int]  # (message kind, payload, perf_counter_ns at receipt)
+
+
+class Node:
+    """One service of one run on its Zenoh session (see the module's docstring)."""
+
+    def __init__(self, session: zenoh.Session, service: str, run: str, mode: str) -> None:
+        self.session = session
+        self.service = service
+        self.run = run
+        self.mode = mode
+        self.keys = data_keys(run)
+        self._kind_of = {key: kind for kind, key in self.keys.items()}
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.peers: set[str] = set()
+        self.required: frozenset[str] = frozenset()
+        self.stopping = False
+        self._held: deque[Received] = deque()
+        self._declared = [session.liveliness().declare_subscriber(tokens_of_run(run), self._on_token, history=True)]
+        self._events = self.publisher("event")
+
+    # Callbacks: no Zenoh calls here, only the queue.
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        received = time.perf_counter_ns()
+        key = str(sample.key_expr)
+        self.inbox.put((self._kind_of.get(key, key), sample.payload.to_bytes(), received))
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        self.inbox.put((ALIVE, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+    def subscribe(self, key_expr: str) -> None:
+        """Deliver the messages under `key_expr` to the inbox, tagged with their kind (or key)."""
+        self._declared.append(self.session.declare_subscriber(key_expr, self._on_sample))
+
+    def publisher(self, kind: str) -> zenoh.Publisher:
+        return self.session.declare_publisher(self.keys[kind], **publisher_options(kind, self.mode))
+
+    def announce(self) -> None:
+        """Declare this service alive, once its subscribers exist."""
+        self._declared.append(self.session.liveliness().declare_token(token_key(self.service, self.run)))
+
+    def event(self, t: float, kind: str, detail: str = "", seq: int = -1, counts: dict[str, int] | None = None) -> None:
+        message = Event(t, self.service, kind, detail, seq, dict(counts or {}))
+        self._events.put(CODECS["event"].encode(message))
+
+    def _on_liveliness(self, key: str, present: bool) -> None:
+        service, _, schema = parse_token(key)
+        if present and schema != SCHEMA_HASH:
+            raise PeerError(f"the {service} of run {self.run} speaks message schema {schema}, this {self.service} "
+                            f"speaks {SCHEMA_HASH}: run the same ctm version on both sides")
+        if present:
+            self.peers.add(service)
+            return
+        self.peers.discard(service)
+        if service in self.required:
+            raise PeerError(f"the {service} of run {self.run} went away")
+
+    def _take(self, deadline: float | None) -> Received | None:
+        """The next data message before `deadline` (monotonic s; None: no limit), or None: either
+        the time is up or a liveliness change was handled, so the caller looks at `peers` again."""
+        if self.stopping:
+            raise Stopped()
+        left = POLL_S if deadline is None else min(POLL_S, deadline - time.monotonic())
+        try:
+            item = self.inbox.get(timeout=left) if left > 0 else self.inbox.get_nowait()
+        except queue.Empty:
+            return None
+        if item[0] == ALIVE:
+            self._on_liveliness(item[1], item[2])
+            return None
+        return item
+
+    def next(self, timeout: float | None = None) -> Received | None:
+        """The next data message (oldest first), or None when none came within `timeout` s."""
+        if self._held:
+            return self._held.popleft()
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            item = self._take(deadline)
+            if item is not None:
+                return item
+            if deadline is not None and time.monotonic() >= deadline and self.inbox.empty():
+                return None
+
+    def wait_for(self, services: Sequence[str], timeout: float) -> None:
+        """Return once every one of `services` is alive; PeerError naming the missing after `timeout` s.
+        Data that arrives meanwhile is kept for `next`."""
+        deadline = time.monotonic() + timeout
+        while missing := sorted(set(services) - self.peers):
+            if time.monotonic() >= deadline:
+                raise PeerError(f"no {' and no '.join(missing)} for run {self.run} within {timeout:g} s: "
+                                f"is it running, with the same --run and reachable endpoints?")
+            item = self._take(deadline)
+            if item is not None:
+                self._held.append(item)
+
+    def wait_gone(self, service: str, timeout: float) -> bool:
+        """Wait until `service` has left (its work is done), dropping late data; False if it is
+        still there after `timeout` s."""
+        self.required = self.required - {service}
+        deadline = time.monotonic() + timeout
+        while service in self.peers and time.monotonic() < deadline:
+            self._take(deadline)
+        return service not in self.peers
+
+
+def decode(kind: str, payload: bytes) -> tuple[msgspec.Struct | None, str]:
+    """(message, "") or (None, why it cannot be decoded); never raises on bad bytes."""
+    try:
+        return CODECS[kind].decode(payload), ""
+    except (msgspec.DecodeError, msgspec.ValidationError) as err:
+        return None, f"undecodable {kind}: {err}"
+
+
+@contextmanager
+def open_node(service: str, run: str, mode: str, config: zenoh.Config) -> Iterator[Node]:
+    """A Node whose session is closed on the way out, with SIGTERM/SIGINT turned into `Stopped`."""
+    gc.freeze()  # what the service built so far lives all run long: keep it out of the collector's sweeps
+    with zenoh.open(config) as session:
+        node = Node(session, service, run, mode)
+
+        def stop(_signum: int, _frame: object) -> None:
+            node.stopping = True
+
+        previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            yield node
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)

@@ -11,10 +11,12 @@ import typer
 from rich.console import Console
 
 from common.scenario import ScenarioError, builtin_names, load_scenario
+from ctm.serve import serve
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
 console = Console()
 err_console = Console(stderr=True)
+app.add_typer(serve, name="serve")
 
 
 class MethodName(str, Enum):

@@ -1,0 +1,104 @@
+"""`ctm serve plant|controller|recorder`: one service of a distributed run, in this process.
+
+`ctm run` starts all three on loopback. To spread them over machines, start each by hand with
+the same scenario and `--run`, and endpoints (or a `--config`, see `deploy/`) that reach each other.
+Exit codes: 0 done, 1 peers missing, incompatible or gone, 2 bad arguments, 143 stopped by a signal.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Callable, Optional
+
+import msgspec
+import typer
+from rich.console import Console
+from rich.markup import escape
+
+from common.keys import KeyExprError, check_run_id
+from common.scenario import Scenario, ScenarioError, from_json, load_scenario
+
+if TYPE_CHECKING:
+    import zenoh
+
+serve = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
+err_console = Console(stderr=True, soft_wrap=True)  # one line per message, for logs and tails
+
+ScenarioArg = Annotated[str, typer.Argument(help="built-in name, TOML path, or a resolved scenario .json")]
+RunOpt = Annotated[str, typer.Option("--run", help="run id: the services of one run share it")]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="FIELD=VALUE override, repeatable")]
+ConnectOpt = Annotated[Optional[list[str]], typer.Option("--connect", help="Zenoh endpoint to connect to, repeatable")]
+ListenOpt = Annotated[Optional[list[str]], typer.Option("--listen", help="Zenoh endpoint to listen on, repeatable")]
+ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="Zenoh JSON5 config (default: $ZENOH_CONFIG, "
+                                                                      "else a loopback peer)")]
+TimeoutOpt = Annotated[float, typer.Option("--peer-timeout", help="seconds to wait for the run's other services")]
+
+
+def scenario_of(source: str, sets: list[str] | None) -> Scenario:
+    if source.endswith(".json"):
+        if sets:
+            raise ScenarioError("--set applies to TOML scenarios; a .json scenario is already resolved")
+        try:
+            return from_json(Path(source).read_bytes())
+        except (OSError, msgspec.DecodeError, msgspec.ValidationError) as err:
+            raise ScenarioError(f"{source}: {err}") from None
+    return load_scenario(source, sets or [])
+
+
+def _serve(service: str, body: Callable[[Scenario, zenoh.Config], None], source: str, sets: list[str] | None,
+           run: str, connect: list[str] | None, listen: list[str] | None, config: Path | None) -> None:
+    """Run `body` with the scenario and Zenoh config; every failure becomes a message and an exit code."""
+    import zenoh  # here, not at the top: the rest of `ctm` should not pay for importing it
+
+    from ctm.transport import PeerError, Stopped, zenoh_config
+
+    code, message = 0, ""
+    try:
+        check_run_id(run)
+        body(scenario_of(source, sets), zenoh_config(connect or (), listen or (), config))
+    except (ScenarioError, KeyExprError, zenoh.ZError) as err:
+        code, message = 2, str(err)
+    except PeerError as err:
+        code, message = 1, str(err)
+    except Stopped:
+        code, message = 143, "stopped by a signal"
+    if message:
+        err_console.print(f"[red]{service}:[/red] {escape(message)}", highlight=False)
+        sys.stderr.flush()
+    raise typer.Exit(code)
+
+
+@serve.command()
+def plant(scenario: ScenarioArg, run: RunOpt, set_: SetOpt = None, connect: ConnectOpt = None,
+          listen: ListenOpt = None, config: ConfigOpt = None, peer_timeout: TimeoutOpt = 10.0,
+          progress: Annotated[bool, typer.Option(help="print `progress <tick> <ticks>` lines on stdout")] = False,
+          ) -> None:
+    """The simulated plant behind the gateway contract: publishes State and Truth, applies Torque."""
+    from services.plant_sim.service import main
+
+    _serve("plant", lambda s, c: main(s, c, run, peer_timeout, progress), scenario, set_, run, connect, listen, config)
+
+
+@serve.command()
+def controller(scenario: ScenarioArg, run: RunOpt, set_: SetOpt = None, connect: ConnectOpt = None,
+               listen: ListenOpt = None, config: ConfigOpt = None, peer_timeout: TimeoutOpt = 10.0) -> None:
+    """The controller: one Torque and one Telemetry per State."""
+    from services.controller.service import main
+
+    _serve("controller", lambda s, c: main(s, c, run, peer_timeout), scenario, set_, run, connect, listen, config)
+
+
+@serve.command()
+def recorder(scenario: ScenarioArg, run: RunOpt,
+             out: Annotated[Path, typer.Option(help="the MCAP to write")],
+             set_: SetOpt = None, connect: ConnectOpt = None,
+             listen: ListenOpt = None, config: ConfigOpt = None, peer_timeout: TimeoutOpt = 10.0) -> None:
+    """The recorder: everything the run publishes into one MCAP."""
+    from services.recorder.service import main
+
+    _serve("recorder", lambda s, c: main(s, c, run, out, peer_timeout), scenario, set_, run, connect, listen, config)
+
+
+if __name__ == "__main__":
+    serve()  # `python -m ctm.serve …`: what the launcher spawns, without the rest of the CLI's imports

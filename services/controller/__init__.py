@@ -1,0 +1,1 @@
+"""The event-driven controller: one Torque and one Telemetry per State, `ctm serve controller`."""

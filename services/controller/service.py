@@ -1,0 +1,61 @@
+"""The controller process: the core's ControllerSide behind Zenoh.
+
+Event-driven, with no timer of its own: each State in gives one Torque and one Telemetry out,
+so whoever publishes State (a simulator or a drive gateway) sets the pace. It subscribes to
+State only, never to Truth. A State it cannot use is reported as an Event and skipped.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import zenoh
+
+from common.loop import ControllerSide
+from common.messages import CODECS, State
+from common.scenario import Scenario
+from ctm.transport import decode, open_node
+
+FINISH_TIMEOUT_S = 60.0  # how long the controller waits for the plant to end the run
+
+
+def state_problem(state: State, dof: int) -> str:
+    """Why the controller cannot use `state` ("" if it can)."""
+    for name, values in (("q", state.q), ("dq", state.dq)):
+        if values is None:
+            continue
+        if len(values) != dof:
+            return f"State {state.seq}: {len(values)} values of {name} for {dof} joints"
+        if not all(math.isfinite(v) for v in values):
+            return f"State {state.seq}: non-finite {name}"
+    return ""
+
+
+def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float = 10.0) -> None:
+    """Serve one run as its controller, until it has answered the run's last State."""
+    controller = ControllerSide(scenario)
+    dof = controller.law.robot.dof
+    last = scenario.steps - 1
+    encode_torque, encode_telemetry = CODECS["torque"].encode, CODECS["telemetry"].encode
+    with open_node("controller", run, scenario.clock.mode, config) as node:
+        node.subscribe(node.keys["state"])
+        torques, telemetry = node.publisher("torque"), node.publisher("telemetry")
+        node.announce()
+        node.wait_for(("plant",), peer_timeout)
+        node.required = frozenset({"plant"})
+        while True:
+            _, payload, _ = node.next()
+            state, why = decode("state", payload)
+            why = why or state_problem(state, dof)
+            if why:
+                node.event(0.0 if state is None else state.t, "rejected", why, -1 if state is None else state.seq)
+                continue
+            torque, telemetry_message = controller.step(state)
+            torques.put(encode_torque(torque))
+            telemetry.put(encode_telemetry(telemetry_message))
+            if state.seq >= last:
+                break
+        # Leave after the plant, so that our token's removal cannot overtake the last Torque.
+        if not node.wait_gone("plant", FINISH_TIMEOUT_S):
+            print(f"controller: the plant of run {run} did not end within {FINISH_TIMEOUT_S:g} s", file=sys.stderr)

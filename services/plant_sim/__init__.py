@@ -1,0 +1,1 @@
+"""The simulated plant behind the gateway contract: `ctm serve plant`."""

@@ -1,0 +1,1 @@
+"""The recorder: everything a run publishes into one MCAP, `ctm serve recorder`."""

@@ -1,0 +1,66 @@
+"""The recorder process: everything under `ctm/<run>/**` into one MCAP, through LogWriter.
+
+It announces itself only once it sees the plant and the controller, that is once it has a link
+to each (peers do not forward for each other), so the plant's tick 0 finds it subscribed to
+both. It finalises the log when the plant's end (or abort) Event has come and every State,
+Torque, Telemetry and Truth of the announced ticks is in, or GRACE_S after that Event; on
+SIGTERM or SIGINT too. A message it cannot decode goes into the log as an Event, never a crash.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import zenoh
+
+from common.keys import run_wildcard
+from common.messages import CODECS, Event
+from common.scenario import Scenario
+from ctm.log import LogWriter
+from ctm.transport import Node, PeerError, decode, open_node
+
+GRACE_S = 2.0
+# The recorder is off the loop's path and its inbox is unbounded: on a small machine, let the
+# plant and the controller have the CPU first (fewer realtime misses, faster lockstep).
+NICENESS = 10
+TICK_KINDS = ("state", "torque", "telemetry", "truth")
+
+
+def record(node: Node, writer: LogWriter) -> Event:
+    """Write messages until the run is over and complete; returns the plant's closing Event."""
+    to_wall = time.time_ns() - time.perf_counter_ns()  # MCAP log times are wall clock, arrivals monotonic
+    closing: Event | None = None
+    finish_by = float("inf")
+    while closing is None or (time.monotonic() < finish_by
+                              and any(writer.counts[kind] < closing.seq for kind in TICK_KINDS)):
+        item = node.next(None if closing is None else max(0.0, finish_by - time.monotonic()))
+        if item is None:
+            continue
+        kind, payload, received = item
+        message, why = decode(kind, payload) if kind in CODECS else (None, f"message on unknown key {kind}")
+        if message is None:
+            message, kind = Event(0.0, "recorder", "rejected", why), "event"
+        writer.write(kind, message, received + to_wall)
+        if kind == "event" and message.source == "plant" and message.kind in ("end", "aborted"):
+            closing, finish_by = message, time.monotonic() + GRACE_S
+            node.required = frozenset()
+    return closing
+
+
+def main(scenario: Scenario, config: zenoh.Config, run: str, out: Path, peer_timeout: float = 10.0) -> None:
+    """Record one run into `out` (an .mcap path)."""
+    os.nice(NICENESS)
+    with open_node("recorder", run, scenario.clock.mode, config) as node:
+        node.subscribe(run_wildcard(run))
+        node.wait_for(("plant", "controller"), peer_timeout)
+        node.required = frozenset({"plant"})
+        writer = LogWriter(out, scenario, run)
+        try:
+            node.announce()
+            closing = record(node, writer)
+        finally:
+            writer.close()
+    if closing.kind == "aborted":
+        raise PeerError(f"the plant aborted run {run}: {closing.detail} (log finalised: {out})")

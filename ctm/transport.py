@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import gc
 import json
+import math
 import os
 import queue
 import signal
@@ -189,6 +190,16 @@ def decode(kind: str, payload: bytes) -> tuple[msgspec.Struct | None, str]:
         return CODECS[kind].decode(payload), ""
     except (msgspec.DecodeError, msgspec.ValidationError) as err:
         return None, f"undecodable {kind}: {err}"
+
+
+def non_finite_field(message: msgspec.Struct) -> str:
+    """The first field of `message` that holds a NaN or an infinity ("" if none)."""
+    for name in message.__struct_fields__:
+        value = getattr(message, name)
+        values = (value,) if isinstance(value, float) else value if isinstance(value, list) else ()
+        if not all(map(math.isfinite, values)):
+            return name
+    return ""
 
 
 @contextmanager

@@ -7,7 +7,6 @@ State only, never to Truth. A State it cannot use is reported as an Event and sk
 
 from __future__ import annotations
 
-import math
 import sys
 
 import zenoh
@@ -15,7 +14,7 @@ import zenoh
 from common.loop import ControllerSide
 from common.messages import CODECS, State
 from common.scenario import Scenario
-from ctm.transport import decode, open_node
+from ctm.transport import decode, non_finite_field, open_node
 
 FINISH_TIMEOUT_S = 60.0  # how long the controller waits for the plant to end the run
 
@@ -23,13 +22,10 @@ FINISH_TIMEOUT_S = 60.0  # how long the controller waits for the plant to end th
 def state_problem(state: State, dof: int) -> str:
     """Why the controller cannot use `state` ("" if it can)."""
     for name, values in (("q", state.q), ("dq", state.dq)):
-        if values is None:
-            continue
-        if len(values) != dof:
+        if values is not None and len(values) != dof:
             return f"State {state.seq}: {len(values)} values of {name} for {dof} joints"
-        if not all(math.isfinite(v) for v in values):
-            return f"State {state.seq}: non-finite {name}"
-    return ""
+    field = non_finite_field(state)
+    return f"State {state.seq}: non-finite {field}" if field else ""
 
 
 def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float = 10.0) -> None:

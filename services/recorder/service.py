@@ -4,7 +4,8 @@ It announces itself only once it sees the plant and the controller, that is once
 to each (peers do not forward for each other), so the plant's tick 0 finds it subscribed to
 both. It finalises the log when the plant's end (or abort) Event has come and every State,
 Torque, Telemetry and Truth of the announced ticks is in, or GRACE_S after that Event; on
-SIGTERM or SIGINT too. A message it cannot decode goes into the log as an Event, never a crash.
+SIGTERM or SIGINT too. A message it cannot decode, or one with a NaN that the JSON log cannot
+carry, goes into the log as an Event instead: never a crash, never a log that cannot be read.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from common.keys import run_wildcard
 from common.messages import CODECS, Event
 from common.scenario import Scenario
 from ctm.log import LogWriter
-from ctm.transport import Node, PeerError, decode, open_node
+from ctm.transport import Node, PeerError, decode, non_finite_field, open_node
 
 GRACE_S = 2.0
 # The recorder is off the loop's path and its inbox is unbounded: on a small machine, let the
@@ -40,6 +41,8 @@ def record(node: Node, writer: LogWriter) -> Event:
             continue
         kind, payload, received = item
         message, why = decode(kind, payload) if kind in CODECS else (None, f"message on unknown key {kind}")
+        if message is not None and (field := non_finite_field(message)):
+            message, why = None, f"{kind} with a non-finite {field}, which JSON cannot carry: not logged"
         if message is None:
             message, kind = Event(0.0, "recorder", "rejected", why), "event"
         writer.write(kind, message, received + to_wall)

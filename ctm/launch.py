@@ -1,0 +1,163 @@
+"""`ctm run` without `--inproc`: plant, controller and recorder as three OS processes on loopback.
+
+The launcher picks a free port for the plant to listen on (the others connect to it), so runs
+started side by side neither share a port nor, with run ids in every key, see each other's
+messages. It shows a progress bar from the plant's `progress` lines once a run takes more than a
+second, stops every service if one fails (quoting its stderr), and evaluates the MCAP.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import secrets
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from common.keys import check_run_id
+from common.metrics import evaluate
+from common.scenario import Scenario, ScenarioError, to_json
+from ctm.log import read_log
+
+PEER_TIMEOUT_S = 30.0  # generous: three services import the stack at once on a small machine
+POLL_S = 0.1
+SHOW_AFTER_S = 1.0
+TAIL_LINES = 15
+
+
+class LaunchError(ScenarioError):
+    """A distributed run that failed; the text names the service and quotes its stderr. A
+    ScenarioError, so that `ctm run` reports it as a clean error."""
+
+
+def new_run_id(scenario: Scenario) -> str:
+    """Scenario, method, time and a random suffix: unique, readable, and one key chunk."""
+    name = re.sub(r"[^A-Za-z0-9_.-]", "_", scenario.name)
+    return f"{name}-{scenario.control.method}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def commands(spec: Path, run_id: str, mcap: Path, endpoint: str, peer_timeout: float) -> dict[str, list[str]]:
+    serve = [sys.executable, "-m", "ctm.serve"]
+    shared = [str(spec), "--run", run_id, "--peer-timeout", f"{peer_timeout:g}"]
+    return {
+        "plant": [*serve, "plant", *shared, "--listen", endpoint, "--progress"],
+        "controller": [*serve, "controller", *shared, "--connect", endpoint],
+        "recorder": [*serve, "recorder", *shared, "--connect", endpoint, "--out", str(mcap)],
+    }
+
+
+class Services:
+    """The running service processes, their stderr files, and the plant's latest tick."""
+
+    def __init__(self, argv: dict[str, list[str]], scratch: Path) -> None:
+        env = {k: v for k, v in os.environ.items() if k != "ZENOH_CONFIG"}  # a local run is self-contained
+        self.stderr = {name: scratch / f"{name}.stderr" for name in argv}
+        self.procs: dict[str, subprocess.Popen] = {}
+        for name, cmd in argv.items():
+            with open(self.stderr[name], "wb") as err:
+                self.procs[name] = subprocess.Popen(
+                    cmd, env=env, stdin=subprocess.DEVNULL, stderr=err, text=True,
+                    stdout=subprocess.PIPE if name == "plant" else subprocess.DEVNULL)
+        self.tick = 0
+        threading.Thread(target=self._read_progress, daemon=True).start()
+
+    def _read_progress(self) -> None:
+        for line in self.procs["plant"].stdout:
+            word, _, rest = line.partition(" ")
+            if word == "progress":
+                self.tick = int(rest.split()[0])
+
+    def failed(self) -> list[str]:
+        return [name for name, proc in self.procs.items() if proc.poll() not in (None, 0)]
+
+    def running(self) -> bool:
+        return any(proc.poll() is None for proc in self.procs.values())
+
+    def tail(self, name: str) -> str:
+        lines = self.stderr[name].read_text(errors="replace").strip().splitlines()[-TAIL_LINES:]
+        return "\n".join(f"    {line}" for line in lines) or "    (no output)"
+
+    def stop(self) -> None:
+        """SIGTERM to whatever still runs (the recorder then finalises its log), SIGKILL if it lingers."""
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+@contextmanager
+def progress_bar(enabled: bool, run_id: str, steps: int) -> Iterator:
+    """A function (tick) -> None that draws a bar, but only once the run has lasted SHOW_AFTER_S."""
+    bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("ticks"),
+                   TimeElapsedColumn(), console=Console(stderr=True), transient=True)
+    task = bar.add_task(run_id, total=steps)
+    started = time.monotonic()
+
+    def show(tick: int) -> None:
+        if enabled and not bar.live.is_started and time.monotonic() - started > SHOW_AFTER_S:
+            bar.start()
+        bar.update(task, completed=tick)
+
+    try:
+        yield show
+    finally:
+        bar.stop()
+
+
+def supervise(services: Services, show, mcap: Path) -> None:
+    """Wait for every service to exit 0; at the first failure stop the rest and raise LaunchError."""
+    while True:
+        if failed := services.failed():
+            services.stop()
+            report = "\n".join(f"  {name} exited with {services.procs[name].returncode}:\n{services.tail(name)}"
+                               for name in failed)
+            raise LaunchError(f"the distributed run failed (log, if any: {mcap}):\n{report}")
+        if not services.running():
+            return
+        show(services.tick)
+        time.sleep(POLL_S)
+
+
+def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, run_id: str | None = None,
+                    peer_timeout: float = PEER_TIMEOUT_S, endpoint: str | None = None) -> dict:
+    """Run `scenario` over Zenoh as three processes; its metrics, as `evaluate` gives them, plus `mcap`.
+
+    The plant listens on `endpoint` (default: a free loopback port), where others may join the run."""
+    run_id = check_run_id(run_id or new_run_id(scenario))
+    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+    mcap = Path(out_dir) / f"{run_id}.mcap"
+    mcap.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="ctm-run-") as scratch:
+        spec = Path(scratch) / "scenario.json"
+        spec.write_bytes(to_json(scenario))
+        services = Services(commands(spec, run_id, mcap, endpoint, peer_timeout), Path(scratch))
+        try:
+            with progress_bar(progress, run_id, scenario.steps) as show:
+                supervise(services, show, mcap)
+        finally:
+            services.stop()
+    log = read_log(mcap)
+    if log.warning:
+        Console(stderr=True).print(f"[yellow]warning:[/yellow] {log.warning}", highlight=False)
+    return {**evaluate(log.trace), "mcap": str(mcap)}

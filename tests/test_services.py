@@ -1,0 +1,151 @@
+"""The distributed run: plant, controller and recorder as real OS processes over Zenoh on loopback.
+
+Each run starts three Python processes (about two seconds of imports each on a small machine), so
+the runs are short and the assertions per run many.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.loop import run_inproc
+from common.messages import CODECS, State, Torque
+from common.metrics import evaluate
+from common.scenario import load_scenario, to_json
+from ctm.launch import LaunchError, Services, commands, free_port, run_distributed
+from ctm.log import read_log
+from ctm.transport import open_node, zenoh_config
+
+TICK_KINDS = ("state", "torque", "telemetry", "truth")
+FIELDS = ("q", "dq", "q_d", "q_hat", "dq_hat", "u", "u_psi", "tau", "tau_applied", "tau_d")
+
+
+def assert_reproduces_inproc(result: dict, scenario) -> None:
+    log = read_log(Path(result["mcap"]))
+    reference = run_inproc(scenario)
+    assert log.complete, log.warning
+    assert log.counts == {**{kind: scenario.steps for kind in TICK_KINDS}, "event": 2}, "one of each per tick"
+    for field in FIELDS:
+        np.testing.assert_allclose(getattr(log.trace, field), getattr(reference, field), rtol=0, atol=1e-9,
+                                   err_msg=field)
+    assert {k: v for k, v in result.items() if k != "mcap"} == evaluate(reference)
+
+
+def test_two_lockstep_runs_at_once_each_reproduce_the_inprocess_run(tmp_path: Path) -> None:
+    """paper-2link and paper-panda6 side by side on one machine: each log holds one message of
+    each kind per tick and the in-process run's numbers, so nothing crossed from one run to the other."""
+    scenarios = [load_scenario(name, ["duration=0.5"]) for name in ("paper-2link", "paper-panda6")]
+    with ThreadPoolExecutor(2) as pool:
+        results = list(pool.map(lambda s: run_distributed(s, tmp_path, progress=False), scenarios))
+    assert len({Path(r["mcap"]) for r in results}) == 2 and all(Path(r["mcap"]).parent == tmp_path for r in results)
+    for result, scenario in zip(results, scenarios):
+        assert_reproduces_inproc(result, scenario)
+
+
+def test_realtime_run_reports_round_trips_and_misses(tmp_path: Path) -> None:
+    out = subprocess.run([sys.executable, "-m", "ctm.cli", "run", "paper-panda6", "--mode", "realtime",
+                          "--set", "duration=0.5", "--out", str(tmp_path), "--json"],
+                         capture_output=True, text=True, timeout=90)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert result["mode"] == "realtime" and isinstance(result["deadline_misses"], int)
+    assert 0 < result["rtt_us"]["p50"] <= result["rtt_us"]["p99"] <= result["rtt_us"]["max"]
+    log = read_log(Path(result["mcap"]))
+    assert log.counts["state"] == log.counts["truth"] == 500
+    end = next(e for e in log.events if e["kind"] == "end")
+    assert result["deadline_misses"] == log.trace.misses <= end["counts"].get("missed", 0)
+    assert end["counts"].get("missed", 0) == np.isnan(log.trace.rtt_us[1:]).sum()  # a miss has no round trip
+
+
+def test_malformed_messages_are_counted_and_reported_not_fatal(tmp_path: Path) -> None:
+    scenario = load_scenario("paper-2link", ["duration=3"])
+    endpoint, run = f"tcp/127.0.0.1:{free_port()}", f"malformed-{time.time_ns()}"
+    with ThreadPoolExecutor(1) as pool:
+        future = pool.submit(run_distributed, scenario, tmp_path, progress=False, run_id=run, endpoint=endpoint)
+        # Join the run as an outsider and feed the plant and the controller malformed messages.
+        with open_node("injector", run, "lockstep", zenoh_config(connect=[endpoint], env={})) as node:
+            node.wait_for(["plant", "controller", "recorder"], 60.0)  # the recorder logs the rejections
+            torques, states = node.publisher("torque"), node.publisher("state")
+            torques.put(b"\xc1 not a torque")
+            torques.put(CODECS["torque"].encode(Torque(10**6, [float("nan")])))
+            states.put(b"\xc1 not a state")
+            states.put(CODECS["state"].encode(State(10**6, 0.0, [float("nan")])))  # one joint of two
+            states.put(CODECS["state"].encode(State(10**6 + 1, 0.0, [float("nan"), 0.0])))
+            result = future.result(timeout=120)
+    log = read_log(Path(result["mcap"]))
+    assert log.trace.ticks == scenario.steps
+    rejected = [e for e in log.events if e["kind"] == "rejected"]
+    assert sum(e["source"] == "plant" for e in rejected) == 2
+    assert sorted(e["detail"].split(":")[0] for e in rejected if e["source"] == "controller") == [
+        "State 1000000", "State 1000001", "undecodable state"]
+    end = next(e for e in log.events if e["kind"] == "end")
+    assert end["counts"]["rejected"] == 2
+
+
+def test_service_without_peers_exits_with_a_clear_message() -> None:
+    started = time.monotonic()
+    out = subprocess.run([sys.executable, "-m", "ctm.cli", "serve", "controller", "paper-2link", "--run", "lonely",
+                          "--peer-timeout", "1", "--connect", f"tcp/127.0.0.1:{free_port()}"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1
+    assert "no plant for run lonely within 1 s" in out.stderr
+    assert time.monotonic() - started < 20  # imports, then the one second
+
+
+def test_a_failing_service_stops_the_run_and_is_quoted(tmp_path: Path) -> None:
+    unstable = load_scenario("paper-2link", ["duration=0.5", "control.wc=2000"])
+    with pytest.raises(LaunchError, match=r"controller exited with 2:\n.*stability check"):
+        run_distributed(unstable, tmp_path, progress=False)
+
+
+def test_recorder_finalises_its_log_on_sigterm(tmp_path: Path) -> None:
+    scenario = load_scenario("paper-2link", ["duration=60"])
+    mcap = tmp_path / "cut.mcap"
+    with tempfile.TemporaryDirectory() as scratch:
+        spec = Path(scratch) / "scenario.json"
+        spec.write_bytes(to_json(scenario))
+        services = Services(commands(spec, "cut-short", mcap, f"tcp/127.0.0.1:{free_port()}", 30.0), Path(scratch))
+        try:
+            deadline = time.monotonic() + 60
+            while services.tick < 300 and time.monotonic() < deadline and not services.failed():
+                time.sleep(0.05)
+            services.procs["recorder"].send_signal(signal.SIGTERM)
+            assert services.procs["recorder"].wait(timeout=20) == 143
+            assert services.procs["plant"].wait(timeout=20) == 1  # its required recorder went away
+            assert "the recorder of run cut-short went away" in services.stderr["plant"].read_text()
+        finally:
+            services.stop()
+    log = read_log(mcap)
+    assert log.complete and 300 <= log.trace.ticks < scenario.steps
+
+
+def test_services_run_as_clients_of_a_router_with_the_deploy_configs(tmp_path: Path) -> None:
+    """The across-machines layout, on loopback: deploy/router.py and three clients."""
+    deploy = Path(__file__).resolve().parent.parent / "deploy"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([sys.executable, str(deploy / "router.py"), "--listen", endpoint],
+                              stdout=subprocess.DEVNULL)
+    mcap = tmp_path / "routed.mcap"
+    extra = {"recorder": ["--out", str(mcap)]}
+    try:
+        clients = {name: subprocess.Popen([sys.executable, "-m", "ctm.serve", name, "paper-2link", "--run", "routed",
+                                           "--set", "duration=0.5", "--config", str(deploy / f"{name}.json5"),
+                                           "--connect", endpoint, *extra.get(name, [])],
+                                          stderr=subprocess.PIPE, text=True)
+                   for name in ("plant", "controller", "recorder")}
+        for name, proc in clients.items():
+            assert proc.wait(timeout=90) == 0, f"{name}: {proc.stderr.read()}"
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+    assert read_log(mcap).counts == {**{kind: 500 for kind in TICK_KINDS}, "event": 2}

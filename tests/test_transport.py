@@ -1,0 +1,132 @@
+"""Keys, Zenoh configs and the service node, with real Zenoh sessions on loopback (one process)."""
+
+from __future__ import annotations
+
+import json
+import time
+from contextlib import ExitStack
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from common.keys import (KeyExprError, check_run_id, data_key, data_keys, parse_token, run_wildcard, token_key,
+                         tokens_of_run)
+from common.messages import CODECS, SCHEMA_HASH, State, Torque
+from ctm.launch import free_port
+from ctm.transport import PeerError, decode, non_finite_field, open_node, publisher_options, zenoh_config
+
+DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
+
+
+def test_keys_of_a_run() -> None:
+    assert data_key("r1", "state") == "ctm/r1/state"
+    assert set(data_keys("r1").values()) == {f"ctm/r1/{k}" for k in ("state", "torque", "telemetry", "truth", "event")}
+    assert run_wildcard("r1") == "ctm/r1/**"
+    assert tokens_of_run("r1") == "ctm/alive/*/r1/*"
+    assert parse_token(token_key("plant", "r1")) == ("plant", "r1", SCHEMA_HASH)
+
+
+@pytest.mark.parametrize("bad", ["a/b", "*", "a**", "", "alive", "x y", "$", "q?"])
+def test_run_ids_that_would_break_the_key_space_are_refused(bad: str) -> None:
+    with pytest.raises(KeyExprError, match="run id"):
+        check_run_id(bad)
+
+
+def test_unknown_kind_and_foreign_token_are_refused() -> None:
+    with pytest.raises(KeyExprError, match="unknown message kind"):
+        data_key("r1", "velocity")
+    with pytest.raises(KeyExprError, match="liveliness token"):
+        parse_token("ctm/r1/state")
+
+
+def test_embedded_config_is_a_loopback_peer_without_multicast() -> None:
+    config = zenoh_config(env={})
+    assert json.loads(config.get_json("mode")) == "peer"
+    assert json.loads(config.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(config.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert json.loads(config.get_json("connect/endpoints")) == []
+
+
+def test_endpoints_override_the_file_and_the_environment(tmp_path: Path) -> None:
+    file = tmp_path / "z.json5"
+    file.write_text('{ mode: "client", connect: { endpoints: ["tcp/10.0.0.1:7447"] } }')
+    from_env = zenoh_config(env={"ZENOH_CONFIG": str(file)})
+    assert json.loads(from_env.get_json("mode")) == "client"
+    overridden = zenoh_config(connect=["tcp/127.0.0.1:9"], listen=["tcp/127.0.0.1:0"], file=file, env={})
+    assert json.loads(overridden.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]
+    assert json.loads(overridden.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+
+
+@pytest.mark.parametrize("path", sorted(DEPLOY.glob("**/*.json5")), ids=lambda p: str(p.relative_to(DEPLOY)))
+def test_deploy_configs_are_valid_zenoh_configs(path: Path) -> None:
+    # zenoh's parser rejects unknown fields and ACL message names, so this catches typos too.
+    assert json.loads(zenoh_config(file=path, env={}).get_json("mode")) in ("router", "client")
+
+
+def test_lockstep_blocks_and_realtime_puts_the_loop_first() -> None:
+    assert publisher_options("truth", "lockstep")["congestion_control"] == zenoh.CongestionControl.BLOCK
+    assert publisher_options("state", "realtime")["priority"] == zenoh.Priority.REAL_TIME
+    assert "priority" not in publisher_options("telemetry", "realtime")
+
+
+def test_decode_reports_garbage_instead_of_raising() -> None:
+    message, why = decode("torque", b"\xc1 not msgpack")
+    assert message is None and "undecodable torque" in why
+    assert decode("torque", CODECS["torque"].encode(Torque(3, [1.0, 2.0]))) == (Torque(3, [1.0, 2.0]), "")
+
+
+def test_non_finite_fields_are_named() -> None:
+    assert non_finite_field(State(1, 0.0, [0.0, float("nan")])) == "q"
+    assert non_finite_field(State(1, 0.0, [0.0], rtt_us=float("inf"))) == "rtt_us"
+    assert non_finite_field(State(1, 0.0, [0.0], None, None)) == ""
+
+
+def pair(stack: ExitStack, run: str) -> tuple:
+    """A plant-side and a controller-side node of `run`, linked on a free loopback port."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    plant = stack.enter_context(open_node("plant", run, "lockstep", zenoh_config(listen=[endpoint], env={})))
+    controller = stack.enter_context(open_node("controller", run, "lockstep", zenoh_config(connect=[endpoint], env={})))
+    return plant, controller, endpoint
+
+
+def test_nodes_find_each_other_and_carry_messages() -> None:
+    with ExitStack() as stack:
+        plant, controller, _ = pair(stack, "t-carry")
+        plant.subscribe(plant.keys["torque"])
+        plant.announce()
+        torques = controller.publisher("torque")
+        controller.announce()
+        plant.wait_for(["controller"], 5.0)
+        controller.wait_for(["plant"], 5.0)
+        torques.put(CODECS["torque"].encode(Torque(7, [0.5])))
+        kind, payload, received = plant.next(5.0)
+        assert kind == "torque" and CODECS["torque"].decode(payload) == Torque(7, [0.5])
+        assert received <= time.perf_counter_ns()
+
+
+def test_missing_peer_is_named_after_the_timeout() -> None:
+    with open_node("plant", "t-alone", "lockstep", zenoh_config(env={})) as node:
+        started = time.monotonic()
+        with pytest.raises(PeerError, match="no controller and no recorder for run t-alone within 0.3 s"):
+            node.wait_for(["controller", "recorder"], 0.3)
+        assert time.monotonic() - started < 1.0
+
+
+def test_peer_with_another_schema_is_refused_by_name() -> None:
+    with ExitStack() as stack:
+        plant, controller, _ = pair(stack, "t-schema")
+        controller.session.liveliness().declare_token(token_key("controller", "t-schema", "0123456789ab"))
+        with pytest.raises(PeerError, match=f"speaks message schema 0123456789ab, this plant speaks {SCHEMA_HASH}"):
+            plant.wait_for(["controller"], 5.0)
+
+
+def test_required_peer_that_leaves_ends_the_wait() -> None:
+    with ExitStack() as stack:
+        plant, controller, _ = pair(stack, "t-gone")
+        controller.announce()
+        plant.wait_for(["controller"], 5.0)
+        plant.required = frozenset({"controller"})
+        controller.session.close()
+        with pytest.raises(PeerError, match="the controller of run t-gone went away"):
+            plant.next(5.0)

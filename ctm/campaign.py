@@ -303,15 +303,18 @@ def execute_all(runs: Sequence[Run], out_dir: Path, workers: int, backend: str =
                     failed = sum(o.status == "failed" for o in outcomes.values())
                     bar.update(task, advance=len(finished), running=len(pending), failed=failed)
             except KeyboardInterrupt:
-                bar.console.print(f"[yellow]interrupted:[/yellow] the {len(pending)} running runs end, no other "
-                                  "starts; rerun the same command to resume")
-                pool.shutdown(wait=False, cancel_futures=True)
+                bar.console.print(f"[yellow]interrupted:[/yellow] waiting for the {len(pending)} running runs, "
+                                  "starting no other; rerun the same command to resume")
+                pool.shutdown(wait=True, cancel_futures=True)
+                outcomes.update({run.run_id: finish(run, future) for future, run in pending.items()})
     return [outcomes.get(run.run_id, Outcome(run, "not run")) for run in runs]
 
 
 def finish(run: Run, future: Future) -> Outcome:
     try:
         result, error, seconds = future.result()
+    except KeyboardInterrupt:  # Ctrl-C reached the worker too
+        return Outcome(run, "not run", error="interrupted")
     except Exception as err:  # the worker process itself died (BrokenProcessPool)
         return Outcome(run, "failed", error=one_line(err))
     return Outcome(run, "done" if result else "failed", result, error, seconds)

@@ -120,3 +120,11 @@ def test_interrupted_campaign_resumes_skipping_complete_runs_and_records_failure
 
     third = CliRunner().invoke(app, ["campaign", str(spec), "--inproc", "--out", str(out)])
     assert "6 reused" in third.stderr and "2 failed" in third.stderr  # failed runs are retried, complete ones not
+
+
+def test_campaign_runs_over_zenoh_by_default(tmp_path: Path) -> None:
+    spec = write(tmp_path, SMALL.replace("seeds = 2", "").replace("control.lpsi = [21600.0, 1e9]", ""))
+    result = CliRunner().invoke(app, ["campaign", str(spec), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 0, result.output
+    rows = read_csv(tmp_path / "out" / "results.csv")
+    assert [r["status"] for r in rows] == ["done", "done"] and all(complete(Path(r["mcap"])) for r in rows)

@@ -30,13 +30,21 @@ def json_lines(text: str) -> list[dict]:
     return [json.loads(line) for line in text.splitlines() if line.startswith("{")]
 
 
-def test_evaluate_gives_exactly_what_run_printed(log: Path) -> None:
+def test_evaluate_gives_exactly_what_a_distributed_run_printed(tmp_path: Path) -> None:
+    ran = cli("run", "paper-2link", "--json", "--method", "PM", "--out", str(tmp_path), *(f"--set={s}" for s in SHORT))
+    assert ran.exit_code == 0, ran.output
+    run_metrics, = json_lines(ran.stdout)
+    evaluated = cli("evaluate", run_metrics["mcap"], "--json")
+    assert evaluated.exit_code == 0, evaluated.output
+    assert json_lines(evaluated.stdout) == [run_metrics]  # exact, "mcap" included
+
+
+def test_in_process_log_gives_exactly_what_run_inproc_printed(log: Path) -> None:
     ran = cli("run", "paper-2link", "--inproc", "--json", "--method", "PM", *(f"--set={s}" for s in SHORT))
-    evaluated = cli("evaluate", str(log), "--json")
-    assert ran.exit_code == 0 and evaluated.exit_code == 0, ran.output + evaluated.output
-    (run_metrics,), (log_metrics,) = json_lines(ran.stdout), json_lines(evaluated.stdout)
+    run_metrics, = json_lines(ran.stdout)
+    log_metrics, = json_lines(cli("evaluate", str(log), "--json").stdout)
     assert log_metrics.pop("mcap") == str(log)
-    assert log_metrics == run_metrics  # exact: the same trace, bit for bit
+    assert log_metrics == run_metrics  # the same trace, bit for bit
 
 
 def test_steady_window_option_changes_only_the_steady_state_error(log: Path) -> None:

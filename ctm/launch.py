@@ -19,7 +19,7 @@ import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -107,8 +107,8 @@ class Services:
 
 
 @contextmanager
-def progress_bar(enabled: bool, run_id: str, steps: int) -> Iterator:
-    """A function (tick) -> None that draws a bar, but only once the run has lasted SHOW_AFTER_S."""
+def progress_bar(enabled: bool, run_id: str, steps: int) -> Iterator[Callable[[int], None]]:
+    """A function of the latest tick that draws a bar, once the run has lasted SHOW_AFTER_S."""
     bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("ticks"),
                    TimeElapsedColumn(), console=Console(stderr=True), transient=True)
     task = bar.add_task(run_id, total=steps)
@@ -125,7 +125,7 @@ def progress_bar(enabled: bool, run_id: str, steps: int) -> Iterator:
         bar.stop()
 
 
-def supervise(services: Services, show, mcap: Path) -> None:
+def supervise(services: Services, show: Callable[[int], None], mcap: Path) -> None:
     """Wait for every service to exit 0; at the first failure stop the rest and raise LaunchError."""
     while True:
         if failed := services.failed():

@@ -14,6 +14,7 @@ import os
 import time
 from pathlib import Path
 
+import msgspec
 import zenoh
 
 from common.keys import run_wildcard
@@ -29,23 +30,29 @@ NICENESS = 10
 TICK_KINDS = ("state", "torque", "telemetry", "truth")
 
 
+def loggable(kind: str, payload: bytes) -> tuple[str, msgspec.Struct]:
+    """What to log for one arrival: the message, or an Event that says why it cannot be logged."""
+    message, why = decode(kind, payload) if kind in CODECS else (None, f"message on unknown key {kind}")
+    if message is not None and (field := non_finite_field(message)):
+        why = f"{kind} with a non-finite {field}, which JSON cannot carry: not logged"
+    return ("event", Event(0.0, "recorder", "rejected", why)) if why else (kind, message)
+
+
+def finished(writer: LogWriter, closing: Event, finish_by: float) -> bool:
+    """Every tick the plant's closing Event announced is in, or the grace time is over."""
+    return time.monotonic() >= finish_by or all(writer.counts[kind] >= closing.seq for kind in TICK_KINDS)
+
+
 def record(node: Node, writer: LogWriter) -> Event:
     """Write messages until the run is over and complete; returns the plant's closing Event."""
     to_wall = time.time_ns() - time.perf_counter_ns()  # MCAP log times are wall clock, arrivals monotonic
-    closing: Event | None = None
-    finish_by = float("inf")
-    while closing is None or (time.monotonic() < finish_by
-                              and any(writer.counts[kind] < closing.seq for kind in TICK_KINDS)):
+    closing, finish_by = None, float("inf")
+    while closing is None or not finished(writer, closing, finish_by):
         item = node.next(None if closing is None else max(0.0, finish_by - time.monotonic()))
         if item is None:
             continue
-        kind, payload, received = item
-        message, why = decode(kind, payload) if kind in CODECS else (None, f"message on unknown key {kind}")
-        if message is not None and (field := non_finite_field(message)):
-            message, why = None, f"{kind} with a non-finite {field}, which JSON cannot carry: not logged"
-        if message is None:
-            message, kind = Event(0.0, "recorder", "rejected", why), "event"
-        writer.write(kind, message, received + to_wall)
+        kind, message = loggable(item[0], item[1])
+        writer.write(kind, message, item[2] + to_wall)
         if kind == "event" and message.source == "plant" and message.kind in ("end", "aborted"):
             closing, finish_by = message, time.monotonic() + GRACE_S
             node.required = frozenset()

@@ -75,14 +75,14 @@ def spread(values: Iterable[float]) -> Spread:
     return Spread(float(finite.mean()), std, float(finite.min()), float(finite.max()), int(finite.size))
 
 
-def group(rows: Iterable[dict], keys: Sequence[str]) -> dict[tuple, list[dict]]:
-    """Rows by their values of `keys` (compared by repr, so lists work), in first-seen order."""
-    groups: dict[tuple, list[dict]] = {}
-    index: dict[tuple, tuple] = {}
+def group(rows: Iterable[dict], keys: Sequence[str]) -> list[tuple[tuple, list[dict]]]:
+    """(values of `keys`, rows) pairs in first-seen order. Values are compared by repr, so that a
+    per-joint list (unhashable) is a grid value like any other."""
+    groups: dict[tuple, tuple[tuple, list[dict]]] = {}
     for row in rows:
         cell = tuple(row.get(k) for k in keys)
-        groups.setdefault(index.setdefault(tuple(map(repr, cell)), cell), []).append(row)
-    return groups
+        groups.setdefault(tuple(map(repr, cell)), (cell, []))[1].append(row)
+    return list(groups.values())
 
 
 def reduction(ours: float, other: float) -> float:

@@ -352,7 +352,7 @@ def summary_tables(campaign: Campaign, rows: Sequence[dict]) -> list[tuple[str, 
         header = [*campaign.axes, "runs", *(f"joint {j + 1}" for j in range(joints))]
         body = [[*map(str, cell), str(len(members)),
                  *(str(spread(r.get(joint_column(metric, j)) for r in members)) for j in range(joints))]
-                for cell, members in cells.items()]
+                for cell, members in cells]
         tables.append((title, header, body))
     return tables
 

@@ -124,20 +124,20 @@ def plot_metric(rows: Sequence[dict], metric: str, x: str, series: Sequence[str]
     joints = sum(1 for key in rows[0] if key.startswith(f"{metric}.j")) if rows else 0
     if joints == 0:
         raise ValueError(f"no run has the metric {metric!r}")
-    xs = list(group(rows, [x]))
-    numeric = all(isinstance(v[0], (int, float)) and not isinstance(v[0], bool) for v in xs)
-    positions = [v[0] for v in xs] if numeric else list(range(len(xs)))
+    xs = [value for (value,), _ in group(rows, [x])]
+    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in xs)
+    positions = xs if numeric else list(range(len(xs)))
     cells = group(rows, series)
     label = METRIC_LABELS.get(metric, metric)
     unit = label[label.rfind("["):] if "[" in label else label  # the title names the metric
     fig, axes = subplot_grid(joints, title or f"{label} against {x}", x, unit)
     width = 0.0 if numeric else 0.6 / max(len(cells), 1)  # side by side at a category
-    for i, (cell, members) in enumerate(cells.items()):
-        by_x = group(members, [x])
+    for i, (cell, members) in enumerate(cells):
+        by_x = {repr(value): at for (value,), at in group(members, [x])}
         label = ", ".join(value_label(p, v) for p, v in zip(series, cell)) or "all runs"
         for j, ax in enumerate(axes):
-            points = [(pos, spread(r.get(joint_column(metric, j)) for r in by_x[key]))
-                      for pos, key in zip(positions, xs) if key in by_x]
+            points = [(pos, spread(r.get(joint_column(metric, j)) for r in by_x[repr(value)]))
+                      for pos, value in zip(positions, xs) if repr(value) in by_x]
             shift = (i - (len(cells) - 1) / 2) * width
             # Categories have no order: markers only; a numeric axis gets its lines.
             ax.errorbar([p + shift for p, _ in points], [s.mean for _, s in points], yerr=[s.std for _, s in points],
@@ -145,7 +145,7 @@ def plot_metric(rows: Sequence[dict], metric: str, x: str, series: Sequence[str]
                         label=label)
     if not numeric:
         for ax in axes:
-            ax.set_xticks(positions, [str(v[0]) for v in xs])
+            ax.set_xticks(positions, [str(v) for v in xs])
             ax.set_xlim(-0.5, len(xs) - 0.5)
     return save(fig, axes, path)
 

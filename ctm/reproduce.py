@@ -135,8 +135,8 @@ def family_tables(outcomes: Sequence[Outcome]) -> tuple[str, list[Loss]]:
     text, losses = [], []
     for metric in FAMILY_METRICS:
         rows = []
-        for (kind,), members in group(runs, ["kind"]).items():
-            cells = {method: [r["result"][metric] for r in rs] for (method,), rs in group(members, ["method"]).items()}
+        for (kind,), members in group(runs, ["kind"]):
+            cells = {method: [r["result"][metric] for r in rs] for (method,), rs in group(members, ["method"])}
             for j in range(len(cells["PM"][0])):
                 stats = {m: spread(values[j] for values in cells.get(m, [])) for m in methods}
                 pm = stats["PM"].mean

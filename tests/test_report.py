@@ -12,7 +12,7 @@ from common.scenario import load_scenario
 from ctm.campaign import record_inproc
 from ctm.cli import app
 from ctm.log import read_log
-from ctm.report import QUANTITIES, labels_for, markdown_table
+from ctm.report import QUANTITIES, labels_for, markdown_table, plot_metric
 
 SHORT = ["duration=0.3", "steady_window=0.1"]
 
@@ -49,6 +49,16 @@ def test_labels_name_the_method_and_whatever_else_differs(logs: Path, tmp_path: 
     seeded = record_inproc(load_scenario("paper-2link", [*SHORT, "disturbance.seed=3", "sensors.seed=3"]),
                            tmp_path / "PM3.mcap", "pm3")
     assert labels_for([traces[0], read_log(seeded).trace], ["a", "b"]) == ["PM, seed=0", "PM, seed=3"]
+
+
+def test_metric_plot_takes_categorical_list_and_numeric_grid_values(tmp_path: Path) -> None:
+    rows = [{"disturbance.magnitude": mag, "control.lpsi": lpsi, "control.method": method, "seed": seed,
+             "steady_state_error.j1": 0.01 * lpsi / 1e4 + seed * 1e-3, "steady_state_error.j2": 0.02}
+            for mag in ([0.5, 0.1], [1.0, 0.2]) for lpsi in (1e4, 2e4) for method in ("PM", "OB") for seed in (0, 1)]
+    for x, others in (("disturbance.magnitude", ["control.method", "control.lpsi"]),
+                      ("control.lpsi", ["control.method", "disturbance.magnitude"])):
+        path = plot_metric(rows, "steady_state_error", x, others, tmp_path / f"{x}.png")
+        assert mpimg.imread(path).shape[1] >= 600
 
 
 def test_markdown_table_aligns_numbers_right() -> None:

@@ -12,6 +12,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from common.metrics import evaluate
+from common.statistics import flatten
 from ctm.log import Log, LogError, read_log
 from ctm.tables import ROWS
 
@@ -34,10 +35,15 @@ def fmt(value: object) -> str:
     return "—" if value is None else str(value)
 
 
-Table_ = tuple[str, list[str], list[list[str]]]  # title, header, rows
+def whole(value: object) -> str:
+    """Microseconds and counts: whole numbers are precise enough."""
+    return fmt(round(value) if isinstance(value, float) else value)
 
 
-def metric_tables(results: list[dict], labels: list[str]) -> list[Table_]:
+TextTable = tuple[str, list[str], list[list[str]]]  # title, header, rows
+
+
+def metric_tables(results: list[dict], labels: list[str]) -> list[TextTable]:
     """One table per metric, as the paper's Tables III and IV: a row per run, a column per joint."""
     joints = max(len(r["rms_tracking_error"]) for r in results)
     header = ["run", "method", *(f"joint {j + 1}" for j in range(joints))]
@@ -47,15 +53,9 @@ def metric_tables(results: list[dict], labels: list[str]) -> list[Table_]:
         if rows:
             tables.append((title, header, rows))
     if any(r.get("mode") == "realtime" or r.get("deadline_misses") for r in results):
-        rows = [[label, r["method"], *(fmt(timing_value(r, key)) for key, _ in TIMING)] for r, label in zip(results, labels)]
+        rows = [[label, r["method"], *(whole(flatten(r).get(key)) for key, _ in TIMING)] for r, label in zip(results, labels)]
         tables.append(("timing", ["run", "method", *(name for _, name in TIMING)], rows))
     return tables
-
-
-def timing_value(result: dict, dotted_key: str) -> object:
-    head, _, tail = dotted_key.partition(".")
-    value = result.get(head)
-    return value.get(tail) if tail and isinstance(value, dict) else value
 
 
 def rich_table(title: str, header: list[str], rows: list[list[str]]) -> Table:
@@ -93,6 +93,7 @@ def command(
             show(result, as_json)
     elif results:
         out = Console()
-        for table in metric_tables(results, [Path(r["mcap"]).stem for r in results]):
+        labels = [Path(r["mcap"]).stem + (" (truncated)" if "warning" in r else "") for r in results]
+        for table in metric_tables(results, labels):
             out.print(rich_table(*table))
     raise typer.Exit(2 if failed else 0)

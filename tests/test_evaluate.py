@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 from common.scenario import load_scenario
 from ctm.campaign import record_inproc
 from ctm.cli import app
+from ctm.evaluate import metric_tables
 
 SHORT = ["duration=0.3", "steady_window=0.1"]
 
@@ -101,3 +102,11 @@ def test_several_logs_give_one_table_per_metric_with_a_row_per_run(log: Path, tm
         assert title in result.stdout
     rows = [line for line in result.stdout.splitlines() if line.startswith("│ ")]
     assert sum(" pm " in r for r in rows) == sum(" ob " in r for r in rows) == 5
+
+
+def test_realtime_runs_get_a_timing_table() -> None:
+    base = {"method": "PM", "rms_tracking_error": [0.1], "rms_torque": [1.0], "deadline_misses": 0}
+    realtime = base | {"mode": "realtime", "deadline_misses": 3, "rtt_us": {"p50": 101.4, "p99": 480.6, "max": 2000.0}}
+    tables = metric_tables([base | {"mode": "lockstep"}, realtime], ["lock", "rt"])
+    assert [t[0] for t in tables] == ["RMS tracking error [rad]", "RMS torque [N·m]", "timing"]
+    assert tables[-1][2] == [["lock", "PM", "0", "—", "—", "—"], ["rt", "PM", "3", "101", "481", "2000"]]

@@ -50,7 +50,7 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float
             torque, telemetry_message = controller.step(state)
             torques.put(encode_torque(torque))
             telemetry.put(encode_telemetry(telemetry_message))
-            if state.seq >= last:
+            if state.seq == last:  # not >=: a stray State from outside must not end the run
                 break
         # Leave after the plant, so that our token's removal cannot overtake the last Torque.
         if not node.wait_gone("plant", FINISH_TIMEOUT_S):

@@ -9,10 +9,12 @@ in-process run compute the same numbers.
 from __future__ import annotations
 
 from collections import deque
+from typing import Callable
 
+import msgspec
 import numpy as np
 
-from common.messages import State, Telemetry, Torque, Truth
+from common.messages import Event, State, Telemetry, Torque, Truth
 from common.scenario import Scenario, per_joint
 from common.setup import (controller_of, disturbance_of, gateway_of, initial_q, plant_of, robot_of, sensors_of)
 from common.trace import Trace, TraceBuilder
@@ -89,8 +91,12 @@ class DelayLine:
         return self.queue.popleft() if len(self.queue) > self.delay else None
 
 
-def run_inproc(scenario: Scenario) -> Trace:
-    """Plant and controller in one process, no transport: the reference for every other run."""
+Sink = Callable[[str, msgspec.Struct, float], None]  # (kind, message, simulated time)
+
+
+def run_inproc(scenario: Scenario, sink: Sink | None = None) -> Trace:
+    """Plant and controller in one process, no transport: the reference for every other run.
+    `sink` sees every message as the services would publish it (e.g. to write a log)."""
     plant = PlantSide(scenario)
     controller = ControllerSide(scenario)
     line = DelayLine(scenario.delay)
@@ -100,4 +106,11 @@ def run_inproc(scenario: Scenario) -> Trace:
         torque, telemetry = controller.step(state)
         truth, _ = plant.apply(line.push(torque))
         trace.add(state=state, torque=torque, telemetry=telemetry, truth=truth)
+        if sink is not None:
+            for kind, message in (("state", state), ("torque", torque), ("telemetry", telemetry), ("truth", truth)):
+                sink(kind, message, state.t)
+    end = Event(plant.t, "plant", "end", f"{plant.k} ticks", plant.k, dict(plant.gateway.counts))
+    trace.add_event(end)
+    if sink is not None:
+        sink("event", end, end.t)
     return trace.build()

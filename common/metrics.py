@@ -7,6 +7,8 @@
 - RMS velocity-estimation error: sqrt(mean((q̇ − v̂)²)) against the simulator's truth [rad/s];
   for CV, v̂ is the tachometer reading, so this is its noise.
 - RMS torque [N·m]; for realtime runs the round trip p50/p99/max [µs] and deadline misses.
+- What the gateway counted (from the plant's end Event): deadline misses, rejected and clamped
+  torques, watchdog trips, torques that came too late to be used.
 """
 
 from __future__ import annotations
@@ -18,6 +20,16 @@ from common.trace import Trace
 
 def rms(x: np.ndarray) -> list[float]:
     return np.sqrt(np.mean(x**2, axis=0)).tolist()
+
+
+GATEWAY_COUNTS = ("missed", "rejected", "clamped", "watchdog", "late")
+
+
+def gateway_counts(trace: Trace) -> dict[str, int]:
+    """The plant's final counts; a log cut before its end Event falls back to the last State's misses."""
+    ends = [e for e in trace.events if e.get("kind") == "end" and e.get("source") == "plant"]
+    counts = ends[-1].get("counts", {}) if ends else {"missed": trace.misses}
+    return {key: int(counts.get(key, 0)) for key in GATEWAY_COUNTS}
 
 
 def evaluate(trace: Trace, steady_window: float | None = None) -> dict:
@@ -34,8 +46,9 @@ def evaluate(trace: Trace, steady_window: float | None = None) -> dict:
         "max_tracking_error": np.max(np.abs(error), axis=0).tolist(),
         "rms_velocity_estimation_error": None if trace.dq is None else rms(trace.dq - trace.dq_hat),
         "rms_torque": rms(trace.tau),
-        "deadline_misses": int(trace.misses),
     }
+    result["gateway"] = gateway_counts(trace)
+    result["deadline_misses"] = result["gateway"]["missed"]
     measured = trace.rtt_us[np.isfinite(trace.rtt_us)]
     if trace.scenario.clock.mode == "realtime" and measured.size:
         p50, p99 = np.percentile(measured, [50, 99])

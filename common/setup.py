@@ -128,3 +128,13 @@ def gateway_of(scenario: Scenario, nominal: Robot, q0: np.ndarray) -> Gateway:
     limit = nominal.torque_limit if g.torque_limit is None else per_joint(g.torque_limit, nominal.dof, "gateway.torque_limit")
     limits = Limits(limit, g.torque_rate_limit, g.watchdog_misses, g.watchdog_timeout)
     return Gateway(limits, scenario.period, nominal.gravity(q0))
+
+
+def validate(scenario: Scenario) -> None:
+    """Build both sides of the run once, so that every ScenarioError surfaces before anything starts."""
+    robot = robot_of(scenario)
+    controller_of(scenario, robot)
+    plant_of(scenario, robot)
+    disturbance_of(scenario, robot.dof)
+    sensors_of(scenario, robot.dof)
+    gateway_of(scenario, robot, initial_q(scenario, robot))

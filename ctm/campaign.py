@@ -43,8 +43,9 @@ from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from common.loop import ControllerSide, DelayLine, PlantSide
+from common.loop import run_inproc
 from common.scenario import Scenario, ScenarioError, load_scenario, to_json
+from common.setup import validate
 from common.statistics import dotted, flatten, group, joint_column, spread
 from ctm.evaluate import evaluate_log
 from ctm.log import LogError, LogWriter
@@ -187,16 +188,11 @@ def mcap_path(out_dir: Path, run_id: str) -> Path:
 
 
 def record_inproc(scenario: Scenario, path: Path, run_id: str) -> Path:
-    """Plant and controller in this process (as `run_inproc`), every message into an MCAP."""
-    plant, controller, line = PlantSide(scenario), ControllerSide(scenario), DelayLine(scenario.delay)
-    writer = LogWriter(path, scenario, run_id)  # after the checks: a rejected scenario leaves no file
-    while not plant.done:
-        state = plant.observe()
-        stamp = round(state.t * 1e9)  # lockstep has no wall clock: log time is simulated time
-        torque, telemetry = controller.step(state)
-        truth, _ = plant.apply(line.push(torque))
-        for kind, message in (("state", state), ("torque", torque), ("telemetry", telemetry), ("truth", truth)):
-            writer.write(kind, message, stamp)
+    """Plant and controller in this process (`run_inproc`), every message into an MCAP."""
+    validate(scenario)  # before the writer: a rejected scenario leaves no file
+    writer = LogWriter(path, scenario, run_id)
+    # Lockstep has no wall clock: log time is simulated time.
+    run_inproc(scenario, lambda kind, message, t: writer.write(kind, message, round(t * 1e9)))
     writer.close()
     return path
 

@@ -117,15 +117,12 @@ def run(
     from common.loop import run_inproc
     from common.metrics import evaluate
 
+    from ctm.launch import LaunchError, run_distributed
+
     chosen = scenario_from_cli(scenario, method, set_, mode)
     try:
-        if inproc:
-            result = evaluate(run_inproc(chosen))
-        else:
-            from ctm.launch import run_distributed
-
-            result = run_distributed(chosen, out, progress=not as_json)
-    except ScenarioError as err:
+        result = evaluate(run_inproc(chosen)) if inproc else run_distributed(chosen, out, progress=not as_json)
+    except (ScenarioError, LaunchError) as err:
         fail(str(err))
     show(result, as_json)
 

@@ -26,7 +26,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from common.keys import check_run_id
 from common.metrics import evaluate
-from common.scenario import Scenario, ScenarioError, to_json
+from common.scenario import Scenario, to_json
+from common.setup import validate
 from ctm.log import read_log
 
 PEER_TIMEOUT_S = 30.0  # generous: three services import the stack at once on a small machine
@@ -35,9 +36,8 @@ SHOW_AFTER_S = 1.0
 TAIL_LINES = 15
 
 
-class LaunchError(ScenarioError):
-    """A distributed run that failed; the text names the service and quotes its stderr. A
-    ScenarioError, so that `ctm run` reports it as a clean error."""
+class LaunchError(RuntimeError):
+    """A distributed run that failed; the text names the service and quotes its stderr."""
 
 
 def new_run_id(scenario: Scenario) -> str:
@@ -144,6 +144,7 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
     """Run `scenario` over Zenoh as three processes; its metrics, as `evaluate` gives them, plus `mcap`.
 
     The plant listens on `endpoint` (default: a free loopback port), where others may join the run."""
+    validate(scenario)  # a bad scenario is one clear error here, not three services failing
     run_id = check_run_id(run_id or new_run_id(scenario))
     endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
     mcap = Path(out_dir) / f"{run_id}.mcap"

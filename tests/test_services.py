@@ -21,7 +21,7 @@ import pytest
 from common.loop import run_inproc
 from common.messages import CODECS, State, Torque
 from common.metrics import evaluate
-from common.scenario import load_scenario, to_json
+from common.scenario import ScenarioError, load_scenario, to_json
 from ctm.launch import LaunchError, Services, commands, free_port, run_distributed
 from ctm.log import read_log
 from ctm.transport import open_node, zenoh_config
@@ -102,7 +102,16 @@ def test_service_without_peers_exits_with_a_clear_message() -> None:
     assert time.monotonic() - started < 20  # imports, then the one second
 
 
-def test_a_failing_service_stops_the_run_and_is_quoted(tmp_path: Path) -> None:
+def test_a_bad_scenario_is_refused_before_any_service_starts(tmp_path: Path) -> None:
+    unstable = load_scenario("paper-2link", ["duration=0.5", "control.wc=2000"])
+    with pytest.raises(ScenarioError, match="stability check"):
+        run_distributed(unstable, tmp_path, progress=False)
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_failing_service_stops_the_run_and_is_quoted(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Skip the launcher's own check, so that the controller process meets the bad gains itself.
+    monkeypatch.setattr("ctm.launch.validate", lambda scenario: None)
     unstable = load_scenario("paper-2link", ["duration=0.5", "control.wc=2000"])
     with pytest.raises(LaunchError, match=r"controller exited with 2:\n.*stability check"):
         run_distributed(unstable, tmp_path, progress=False)

@@ -63,7 +63,8 @@ def test_realtime_run_reports_round_trips_and_misses(tmp_path: Path) -> None:
     log = read_log(Path(result["mcap"]))
     assert log.counts["state"] == log.counts["truth"] == 500
     end = next(e for e in log.events if e["kind"] == "end")
-    assert result["deadline_misses"] == log.trace.misses <= end["counts"].get("missed", 0)
+    # The last State is sent before its tick's miss can be counted: the end Event has the full count.
+    assert log.trace.misses <= result["deadline_misses"] == end["counts"].get("missed", 0)
     assert end["counts"].get("missed", 0) == np.isnan(log.trace.rtt_us[1:]).sum()  # a miss has no round trip
 
 

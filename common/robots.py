@@ -159,31 +159,41 @@ def _without_hand(urdf: str) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
-def _panda(locked: list[str], with_hand: bool) -> pin.Model:
-    """The Panda with `locked` joints fixed at their value in the ready pose."""
-    urdf = panda_urdf_path().read_text()
-    full = pin.buildModelFromXML(urdf if with_hand else _without_hand(urdf))
-    q_ref = pin.neutral(full)
-    q_ref[:7] = PANDA_HOME
-    ids = [full.getJointId(name) for name in locked if full.existJointName(name)]
-    return pin.buildReducedModel(full, ids, q_ref)
+@dataclass(frozen=True)
+class Description:
+    """What every engine builds a robot from: the URDF, the joints locked (at which angle), the home pose."""
+
+    name: str
+    urdf: str
+    locked: dict[str, float]
+    home: np.ndarray | None  # None: the model's neutral configuration
 
 
+def describe(name: str) -> Description:
+    """The registry entry `name` (`two-link`, `panda`, `panda6`), or a URDF file's path."""
+    if name == "two-link":
+        return Description(name, two_link_urdf(), {}, np.zeros(2))
+    if name in ("panda", "panda6"):
+        urdf = panda_urdf_path().read_text()
+        if name == "panda":
+            return Description(name, urdf, dict.fromkeys(FINGERS, 0.0), PANDA_HOME.copy())
+        return Description(name, _without_hand(urdf), {"panda_joint2": float(PANDA_HOME[1])}, PANDA6_HOME.copy())
+    path = Path(name)
+    if path.suffix == ".urdf" and path.is_file():
+        return Description(path.stem, path.read_text(), {}, None)
+    raise ValueError(f"unknown robot {name!r}: use one of {', '.join(ROBOTS)} or the path of a .urdf file")
 
 
 def load_robot(name: str) -> Robot:
-    """A robot by registry name (`two-link`, `panda`, `panda6`) or by URDF path."""
-    if name == "two-link":
-        return Robot(name, pin.buildModelFromXML(two_link_urdf()), np.zeros(2))
-    if name == "panda":
-        return Robot(name, _panda(FINGERS, with_hand=True), PANDA_HOME.copy())
-    if name == "panda6":
-        return Robot(name, _panda(["panda_joint2"], with_hand=False), PANDA6_HOME.copy())
-    path = Path(name)
-    if path.suffix == ".urdf" and path.is_file():
-        model = pin.buildModelFromUrdf(str(path))
-        return Robot(path.stem, model, pin.neutral(model))
-    raise ValueError(f"unknown robot {name!r}: use one of {', '.join(ROBOTS)} or the path of a .urdf file")
+    """A robot by registry name or by URDF path, as a Pinocchio model with its locked joints fixed."""
+    d = describe(name)
+    model = pin.buildModelFromXML(d.urdf)
+    if d.locked:
+        q_ref = pin.neutral(model)
+        for joint, angle in d.locked.items():
+            q_ref[model.joints[model.getJointId(joint)].idx_q] = angle
+        model = pin.buildReducedModel(model, [model.getJointId(j) for j in d.locked], q_ref)
+    return Robot(d.name, model, pin.neutral(model) if d.home is None else d.home)
 
 
 ROBOTS = ("two-link", "panda", "panda6")

@@ -104,6 +104,7 @@ class Gateway(Spec):
 
 
 class Plant(Spec):
+    engine: Literal["pinocchio", "mujoco"] = "pinocchio"  # mujoco: an independent engine, its own friction
     substeps: int = 4  # RK4 steps per tick
 
 

@@ -13,6 +13,7 @@ from common.ctm import ComputedTorque
 from common.disturbance import disturbance_table
 from common.gateway import Gateway, Limits
 from common.methods import Gains, make_estimate
+from common.mujoco_model import MujocoPlant, load_mujoco
 from common.plant import Friction, RigidBodyPlant
 from common.robots import Robot, load_robot
 from common.scenario import Scenario, ScenarioError, per_joint
@@ -89,22 +90,28 @@ def controller_of(scenario: Scenario, robot: Robot | None = None) -> ComputedTor
     return ComputedTorque(robot, reference_of(scenario, robot), estimate, gains, scenario.delay, q0, observer_q0)
 
 
-def true_robot_of(scenario: Scenario, nominal: Robot) -> Robot:
+def _mismatch_of(scenario: Scenario, dof: int) -> dict:
     m = scenario.mismatch
     if len(m.payload_com) != 3:
         raise ScenarioError(f"mismatch.payload_com: expected 3 coordinates, got {len(m.payload_com)}")
-    scale = per_joint(m.inertia_scale, nominal.dof, "mismatch.inertia_scale")
+    scale = per_joint(m.inertia_scale, dof, "mismatch.inertia_scale")
     if np.any(scale <= 0.0):
         raise ScenarioError("mismatch.inertia_scale: must be positive")
-    return nominal.perturbed(scale, m.payload_mass, np.array(m.payload_com))
+    return {"inertia_scale": scale, "payload_mass": m.payload_mass, "payload_com": np.array(m.payload_com)}
 
 
-def plant_of(scenario: Scenario, nominal: Robot) -> RigidBodyPlant:
+def plant_of(scenario: Scenario, nominal: Robot) -> RigidBodyPlant | MujocoPlant:
+    """The true robot: the nominal model with the scenario's mismatch, on Pinocchio or on MuJoCo."""
     m, dof = scenario.mismatch, nominal.dof
-    friction = Friction(per_joint(m.viscous, dof, "mismatch.viscous"), per_joint(m.coulomb, dof, "mismatch.coulomb"),
-                        m.coulomb_smoothing)
-    return RigidBodyPlant(true_robot_of(scenario, nominal), friction, initial_q(scenario, nominal),
-                          per_joint(scenario.initial.dq, dof, "initial.dq"), scenario.period, scenario.plant.substeps)
+    viscous = per_joint(m.viscous, dof, "mismatch.viscous")
+    coulomb = per_joint(m.coulomb, dof, "mismatch.coulomb")
+    q0, dq0 = initial_q(scenario, nominal), per_joint(scenario.initial.dq, dof, "initial.dq")
+    mismatch = _mismatch_of(scenario, dof)
+    if scenario.plant.engine == "mujoco":
+        model = load_mujoco(scenario.robot, **mismatch)
+        return MujocoPlant(model, q0, dq0, scenario.period, scenario.plant.substeps, viscous, coulomb)
+    return RigidBodyPlant(nominal.perturbed(**mismatch), Friction(viscous, coulomb, m.coulomb_smoothing), q0, dq0,
+                          scenario.period, scenario.plant.substeps)
 
 
 def disturbance_of(scenario: Scenario, dof: int) -> np.ndarray:

@@ -32,9 +32,12 @@ def fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
-def scenario_from_cli(name: str, method: MethodName | None, overrides: list[str] | None, mode: str | None = None):
-    """The scenario with --method, --mode and --set applied, or a clean exit naming the problem."""
+def scenario_from_cli(name: str, method: MethodName | None, overrides: list[str] | None, mode: str | None = None,
+                      allow_unstable: bool = False):
+    """The scenario with --method, --mode, --allow-unstable and --set applied, or a clean exit naming the problem."""
     sets = list(overrides or [])
+    if allow_unstable:
+        sets.append("control.allow_unstable=true")
     if method is not None:
         sets.append(f"control.method={method.value}")
     if mode is not None:
@@ -110,6 +113,8 @@ def run(
     mode: Annotated[Optional[str], typer.Option(help="lockstep or realtime (override clock.mode)")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="FIELD=VALUE override, repeatable")] = None,
     inproc: Annotated[bool, typer.Option("--inproc", help="plant and controller in this process, no Zenoh")] = False,
+    allow_unstable: Annotated[bool, typer.Option("--allow-unstable",
+                                                 help="run even if the gains fail the sampled stability check")] = False,
     out: Annotated[Path, typer.Option(help="directory for the MCAP log")] = Path("runs"),
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
 ) -> None:
@@ -119,7 +124,7 @@ def run(
 
     from ctm.launch import LaunchError, run_distributed
 
-    chosen = scenario_from_cli(scenario, method, set_, mode)
+    chosen = scenario_from_cli(scenario, method, set_, mode, allow_unstable)
     try:
         result = evaluate(run_inproc(chosen)) if inproc else run_distributed(chosen, out, progress=not as_json)
     except (ScenarioError, LaunchError) as err:

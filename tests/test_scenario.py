@@ -60,6 +60,17 @@ def test_unstable_gains_are_refused_with_the_joint_and_figure():
     controller_of(load_scenario("paper-2link", ["control.wc=500", "clock.delay=1", "control.allow_unstable=true"]))
 
 
+def test_cli_refuses_unstable_gains_unless_told_to_run_them():
+    from typer.testing import CliRunner
+
+    from ctm.cli import app
+
+    args = ["run", "paper-2link", "--inproc", "--set", "control.wc=500", "--set", "clock.delay=1", "--set", "duration=0.05"]
+    refused = CliRunner().invoke(app, args)
+    assert refused.exit_code == 2 and "spectral radius 1.09" in refused.stderr
+    assert CliRunner().invoke(app, [*args, "--allow-unstable"]).exit_code == 0
+
+
 def test_cli_reports_a_bad_scenario_in_one_line_without_a_traceback(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[control]\nmethod = "PM"\nwc = "x"\n')

@@ -13,7 +13,9 @@ import sys
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import pytest
@@ -118,25 +120,44 @@ def test_a_failing_service_stops_the_run_and_is_quoted(tmp_path: Path, monkeypat
         run_distributed(unstable, tmp_path, progress=False)
 
 
-def test_recorder_finalises_its_log_on_sigterm(tmp_path: Path) -> None:
+@contextmanager
+def long_run(tmp_path: Path, run: str) -> Iterator[tuple[Services, Path, int]]:
+    """A 60 s lockstep run of paper-2link, yielded once it is past tick 300."""
     scenario = load_scenario("paper-2link", ["duration=60"])
-    mcap = tmp_path / "cut.mcap"
+    mcap = tmp_path / f"{run}.mcap"
     with tempfile.TemporaryDirectory() as scratch:
         spec = Path(scratch) / "scenario.json"
         spec.write_bytes(to_json(scenario))
-        services = Services(commands(spec, "cut-short", mcap, f"tcp/127.0.0.1:{free_port()}", 30.0), Path(scratch))
+        services = Services(commands(spec, run, mcap, f"tcp/127.0.0.1:{free_port()}", 30.0), Path(scratch))
         try:
             deadline = time.monotonic() + 60
             while services.tick < 300 and time.monotonic() < deadline and not services.failed():
                 time.sleep(0.05)
-            services.procs["recorder"].send_signal(signal.SIGTERM)
-            assert services.procs["recorder"].wait(timeout=20) == 143
-            assert services.procs["plant"].wait(timeout=20) == 1  # its required recorder went away
-            assert "the recorder of run cut-short went away" in services.stderr["plant"].read_text()
+            yield services, mcap, scenario.steps
         finally:
             services.stop()
+
+
+def test_recorder_finalises_its_log_on_sigterm(tmp_path: Path) -> None:
+    with long_run(tmp_path, "cut-short") as (services, mcap, steps):
+        services.procs["recorder"].send_signal(signal.SIGTERM)
+        assert services.procs["recorder"].wait(timeout=20) == 143
+        assert services.procs["plant"].wait(timeout=20) == 1  # its required recorder went away
+        assert "the recorder of run cut-short went away" in services.stderr["plant"].read_text()
     log = read_log(mcap)
-    assert log.complete and 300 <= log.trace.ticks < scenario.steps
+    assert log.complete and 300 <= log.trace.ticks < steps
+
+
+def test_a_killed_controller_aborts_the_run_and_the_log_keeps_every_tick_until_then(tmp_path: Path) -> None:
+    with long_run(tmp_path, "no-brain") as (services, mcap, steps):
+        services.procs["controller"].kill()  # SIGKILL: no goodbye, only its liveliness token vanishes
+        assert services.procs["plant"].wait(timeout=20) == 1
+        assert "the controller of run no-brain went away" in services.stderr["plant"].read_text()
+        assert services.procs["recorder"].wait(timeout=20) == 1  # it reports the abort, after finalising
+    log = read_log(mcap)
+    assert log.complete and 300 <= log.trace.ticks < steps
+    assert [e["kind"] for e in log.events if e["source"] == "plant"][-1] == "aborted"
+    assert log.counts["state"] - log.counts["torque"] <= 1  # only the State it was answering may be unanswered
 
 
 def test_services_run_as_clients_of_a_router_with_the_deploy_configs(tmp_path: Path) -> None:

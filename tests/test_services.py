@@ -23,6 +23,7 @@ import pytest
 from common.loop import run_inproc
 from common.messages import CODECS, State, Torque
 from common.metrics import evaluate
+from common.robots import load_robot
 from common.scenario import ScenarioError, load_scenario, to_json
 from ctm.launch import LaunchError, Services, commands, free_port, run_distributed
 from ctm.log import read_log
@@ -180,3 +181,36 @@ def test_services_run_as_clients_of_a_router_with_the_deploy_configs(tmp_path: P
         router.terminate()
         router.wait(timeout=10)
     assert read_log(mcap).counts == {**{kind: 500 for kind in TICK_KINDS}, "event": 2}
+
+
+def test_a_hung_controller_trips_the_watchdog_into_the_safe_state_in_realtime(tmp_path: Path) -> None:
+    """SIGSTOP the controller for 0.3 s of a realtime run: more than 20 consecutive misses, the
+    gateway holds gravity compensation plus damping from then on, and the run still ends cleanly."""
+    scenario = load_scenario("paper-2link", ["duration=3", "clock.mode=realtime"])
+    mcap = tmp_path / "hung.mcap"
+    with tempfile.TemporaryDirectory() as scratch:
+        spec = Path(scratch) / "scenario.json"
+        spec.write_bytes(to_json(scenario))
+        services = Services(commands(spec, "hung", mcap, f"tcp/127.0.0.1:{free_port()}", 30.0), Path(scratch))
+        try:
+            deadline = time.monotonic() + 60
+            while services.tick < 1000 and time.monotonic() < deadline and not services.failed():
+                time.sleep(0.01)
+            services.procs["controller"].send_signal(signal.SIGSTOP)
+            time.sleep(0.3)  # well inside the 1 s liveliness lease: hung, not gone
+            services.procs["controller"].send_signal(signal.SIGCONT)
+            for name in ("plant", "controller", "recorder"):
+                assert services.procs[name].wait(timeout=60) == 0, services.tail(name)
+        finally:
+            services.stop()
+    log = read_log(mcap)
+    trips = [e for e in log.events if e["kind"] == "watchdog"]
+    assert len(trips) == 1 and "consecutive misses" in trips[0]["detail"]
+    end = next(e for e in log.events if e["kind"] == "end")
+    assert end["counts"]["watchdog"] == 1 and end["counts"]["missed"] >= scenario.gateway.watchdog_misses
+    # After the trip the applied torque is the safe one, whatever the controller asked for.
+    robot, trace = load_robot("two-link"), log.trace
+    after = np.flatnonzero(trace.seq >= trips[0]["seq"])
+    safe = [robot.gravity(trace.q[i]) - scenario.gateway.safe_damping * trace.dq[i] for i in after]
+    np.testing.assert_allclose(trace.tau_applied[after], safe, atol=1e-12)
+    assert not np.allclose(trace.tau_applied[after], trace.tau[after])

@@ -116,6 +116,7 @@ def run(
     allow_unstable: Annotated[bool, typer.Option("--allow-unstable",
                                                  help="run even if the gains fail the sampled stability check")] = False,
     out: Annotated[Path, typer.Option(help="directory for the MCAP log")] = Path("runs"),
+    live: Annotated[Optional[int], typer.Option(help="show the run in Foxglove: WebSocket port (e.g. 8765)")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
 ) -> None:
     """Run a scenario and print its per-joint metrics."""
@@ -124,9 +125,12 @@ def run(
 
     from ctm.launch import LaunchError, run_distributed
 
+    if inproc and live is not None:
+        fail("--live shows a distributed run; drop --inproc")
     chosen = scenario_from_cli(scenario, method, set_, mode, allow_unstable)
     try:
-        result = evaluate(run_inproc(chosen)) if inproc else run_distributed(chosen, out, progress=not as_json)
+        result = (evaluate(run_inproc(chosen)) if inproc
+                  else run_distributed(chosen, out, progress=not as_json, live=live))
     except (ScenarioError, LaunchError) as err:
         fail(str(err))
     show(result, as_json)

@@ -73,13 +73,16 @@ class LogWriter:
         self.flush_every = flush_every
         self._since_flush = 0
 
-    def write(self, kind: str, message: msgspec.Struct, log_time_ns: int) -> None:
-        self._writer.add_message(self._channels[kind], log_time=log_time_ns, data=self._encoder.encode(message),
+    def write(self, kind: str, message: msgspec.Struct, log_time_ns: int) -> bytes:
+        """Append one message; returns its JSON, for whoever else wants to show it (a live view)."""
+        data = self._encoder.encode(message)
+        self._writer.add_message(self._channels[kind], log_time=log_time_ns, data=data,
                                  publish_time=log_time_ns, sequence=self.counts[kind])
         self.counts[kind] += 1
         self._since_flush += 1
         if self._since_flush >= self.flush_every:
             self.flush()
+        return data
 
     def flush(self) -> None:
         """End the open chunk and push it to the disk."""

@@ -93,11 +93,14 @@ def controller(scenario: ScenarioArg, run: RunOpt, set_: SetOpt = None, connect:
 def recorder(scenario: ScenarioArg, run: RunOpt,
              out: Annotated[Path, typer.Option(help="the MCAP to write")],
              set_: SetOpt = None, connect: ConnectOpt = None,
-             listen: ListenOpt = None, config: ConfigOpt = None, peer_timeout: TimeoutOpt = 10.0) -> None:
-    """The recorder: everything the run publishes into one MCAP."""
+             listen: ListenOpt = None, config: ConfigOpt = None, peer_timeout: TimeoutOpt = 10.0,
+             live: Annotated[Optional[int], typer.Option(help="serve the run to Foxglove on this WebSocket port")] = None,
+             ) -> None:
+    """The recorder: everything the run publishes into one MCAP (and, with --live, to Foxglove)."""
     from services.recorder.service import main
 
-    _serve("recorder", lambda s, c: main(s, c, run, out, peer_timeout), scenario, set_, run, connect, listen, config)
+    _serve("recorder", lambda s, c: main(s, c, run, out, peer_timeout, live), scenario, set_, run, connect, listen,
+           config)
 
 
 if __name__ == "__main__":

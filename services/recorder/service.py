@@ -20,6 +20,7 @@ import zenoh
 from common.keys import run_wildcard
 from common.messages import CODECS, Event
 from common.scenario import Scenario
+from ctm.live import LiveView
 from ctm.log import LogWriter
 from ctm.transport import Node, PeerError, decode, non_finite_field, open_node
 
@@ -43,8 +44,9 @@ def finished(writer: LogWriter, closing: Event, finish_by: float) -> bool:
     return time.monotonic() >= finish_by or all(writer.counts[kind] >= closing.seq for kind in TICK_KINDS)
 
 
-def record(node: Node, writer: LogWriter) -> Event:
-    """Write messages until the run is over and complete; returns the plant's closing Event."""
+def record(node: Node, writer: LogWriter, live: LiveView | None = None) -> Event:
+    """Write messages (and show them live) until the run is over and complete; returns the
+    plant's closing Event."""
     to_wall = time.time_ns() - time.perf_counter_ns()  # MCAP log times are wall clock, arrivals monotonic
     closing, finish_by = None, float("inf")
     while closing is None or not finished(writer, closing, finish_by):
@@ -52,25 +54,33 @@ def record(node: Node, writer: LogWriter) -> Event:
         if item is None:
             continue
         kind, message = loggable(item[0], item[1])
-        writer.write(kind, message, item[2] + to_wall)
+        data = writer.write(kind, message, item[2] + to_wall)
+        if live is not None:
+            live.log(kind, data, item[2] + to_wall)
         if kind == "event" and message.source == "plant" and message.kind in ("end", "aborted"):
             closing, finish_by = message, time.monotonic() + GRACE_S
             node.required = frozenset()
     return closing
 
 
-def main(scenario: Scenario, config: zenoh.Config, run: str, out: Path, peer_timeout: float = 10.0) -> None:
-    """Record one run into `out` (an .mcap path)."""
+def main(scenario: Scenario, config: zenoh.Config, run: str, out: Path, peer_timeout: float = 10.0,
+         live_port: int | None = None) -> None:
+    """Record one run into `out` (an .mcap path); with `live_port`, serve it to Foxglove as it goes."""
     os.nice(NICENESS)
-    with open_node("recorder", run, scenario.clock.mode, config) as node:
-        node.subscribe(run_wildcard(run))
-        node.wait_for(("plant", "controller"), peer_timeout)
-        node.required = frozenset({"plant"})
-        writer = LogWriter(out, scenario, run)
-        try:
-            node.announce()
-            closing = record(node, writer)
-        finally:
-            writer.close()
+    live = None if live_port is None else LiveView(live_port)
+    try:
+        with open_node("recorder", run, scenario.clock.mode, config) as node:
+            node.subscribe(run_wildcard(run))
+            node.wait_for(("plant", "controller"), peer_timeout)
+            node.required = frozenset({"plant"})
+            writer = LogWriter(out, scenario, run)
+            try:
+                node.announce()
+                closing = record(node, writer, live)
+            finally:
+                writer.close()
+    finally:
+        if live is not None:
+            live.close()
     if closing.kind == "aborted":
         raise PeerError(f"the plant aborted run {run}: {closing.detail} (log finalised: {out})")

@@ -1,0 +1,51 @@
+"""The live view: a Foxglove client connected to `ctm run --live` sees the log's channels and data."""
+
+import json
+import threading
+import time
+from pathlib import Path
+
+from websockets.sync.client import connect
+
+from common.scenario import load_scenario
+from ctm.launch import free_port, run_distributed
+
+SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk serves (the Foxglove app speaks it)
+MESSAGE_DATA = 0x01  # first byte of a binary server frame carrying a message
+
+
+def connect_when_up(uri: str, timeout: float = 30.0):
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return connect(uri, subprotocols=[SUBPROTOCOL], open_timeout=2)
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
+
+
+def test_a_foxglove_client_receives_the_runs_states_live(tmp_path: Path) -> None:
+    port = free_port()
+    scenario = load_scenario("paper-2link", ["duration=4"])
+    result: dict = {}
+    runner = threading.Thread(target=lambda: result.update(run_distributed(scenario, tmp_path, False, live=port)))
+    runner.start()
+    try:
+        with connect_when_up(f"ws://127.0.0.1:{port}") as ws:
+            channels: dict[str, dict] = {}
+            while "/state" not in channels:
+                frame = ws.recv(timeout=30)
+                if isinstance(frame, str) and json.loads(frame).get("op") == "advertise":
+                    channels.update({c["topic"]: c for c in json.loads(frame)["channels"]})
+            assert {"/state", "/torque", "/telemetry", "/truth", "/event"} <= set(channels)
+            assert json.loads(channels["/state"]["schema"])["type"] == "object"
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": channels["/state"]["id"]}]}))
+            while not isinstance(frame := ws.recv(timeout=30), bytes) or frame[0] != MESSAGE_DATA:
+                pass
+            # opcode, subscription id (u32), log time (u64), then the JSON message itself
+            state = json.loads(frame[1 + 4 + 8:])
+            assert len(state["q"]) == 2 and state["seq"] >= 0
+    finally:
+        runner.join(timeout=60)
+    assert result["steps"] == scenario.steps  # the live view costs the log nothing

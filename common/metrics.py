@@ -8,7 +8,8 @@
   for CV, v̂ is the tachometer reading, so this is its noise.
 - RMS torque [N·m]; for realtime runs the round trip p50/p99/max [µs] and deadline misses.
 - What the gateway counted (from the plant's end Event): deadline misses, rejected and clamped
-  torques, watchdog trips, torques that came too late to be used.
+  torques, watchdog trips, torques that came too late to be used, and ticks the realtime plant
+  itself started more than half a period late (overruns: it could not keep the clock).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ def rms(x: np.ndarray) -> list[float]:
     return np.sqrt(np.mean(x**2, axis=0)).tolist()
 
 
-GATEWAY_COUNTS = ("missed", "rejected", "clamped", "watchdog", "late")
+GATEWAY_COUNTS = ("missed", "rejected", "clamped", "watchdog", "late", "overrun")
 
 
 def gateway_counts(trace: Trace) -> dict[str, int]:

@@ -7,11 +7,13 @@ import time
 SPIN_NS = 500_000  # spin, not sleep, for the last 0.5 ms before a deadline: sleep overshoots
 
 
-def wait_until(deadline_ns: int) -> None:
-    """Return at `deadline_ns` (perf_counter ns). Schedule on t0 + k·T and pass that here: lateness
-    then never accumulates over a run."""
+def wait_until(deadline_ns: int) -> int:
+    """Return at `deadline_ns` (perf_counter ns), or at once if it has passed; returns how late
+    (ns) the caller already was. Schedule on t0 + k·T and pass that here: lateness then never
+    accumulates over a run."""
     left = deadline_ns - time.perf_counter_ns()
     if left > SPIN_NS:
         time.sleep((left - SPIN_NS) / 1e9)
     while time.perf_counter_ns() < deadline_ns:
         time.sleep(0)  # releases the GIL, so that Zenoh callbacks can stamp arrivals meanwhile
+    return max(0, -left)

@@ -69,13 +69,16 @@ def zenoh_config(connect: Sequence[str] = (), listen: Sequence[str] = (), file: 
 
 
 def publisher_options(kind: str, mode: str) -> dict:
-    """Block rather than drop, always: the recorder's inbox is unbounded, so a put only blocks when
-    the transport itself is stuck, and then a dropped message would be lost to the log too. In
-    realtime the loop's own messages go first and unbatched."""
-    if mode == "realtime" and kind in ("state", "torque"):
-        return {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": zenoh.Priority.REAL_TIME,
+    """Lockstep blocks rather than drops: the loop waits anyway, and the log must lose nothing.
+    Realtime never lets a congested link stall the loop: data is dropped at a full queue (the
+    log's counts then say what was lost), the loop's own messages go first and unbatched. Events
+    are rare and say what happened, so they block in both modes."""
+    if kind == "event" or mode == "lockstep":
+        return {"congestion_control": zenoh.CongestionControl.BLOCK}
+    if kind in ("state", "torque"):
+        return {"congestion_control": zenoh.CongestionControl.DROP, "priority": zenoh.Priority.REAL_TIME,
                 "express": True}
-    return {"congestion_control": zenoh.CongestionControl.BLOCK}
+    return {"congestion_control": zenoh.CongestionControl.DROP}
 
 
 Received = tuple[str, bytes, int]  # (message kind, payload, perf_counter_ns at receipt)

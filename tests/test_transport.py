@@ -66,6 +66,8 @@ def test_deploy_configs_are_valid_zenoh_configs(path: Path) -> None:
 
 def test_lockstep_blocks_and_realtime_puts_the_loop_first() -> None:
     assert publisher_options("truth", "lockstep")["congestion_control"] == zenoh.CongestionControl.BLOCK
+    assert publisher_options("state", "realtime")["congestion_control"] == zenoh.CongestionControl.DROP
+    assert publisher_options("event", "realtime")["congestion_control"] == zenoh.CongestionControl.BLOCK
     assert publisher_options("state", "realtime")["priority"] == zenoh.Priority.REAL_TIME
     assert "priority" not in publisher_options("telemetry", "realtime")
 

@@ -8,6 +8,7 @@ State only, never to Truth. A State it cannot use is reported as an Event and sk
 from __future__ import annotations
 
 import sys
+import time
 
 import zenoh
 
@@ -17,6 +18,9 @@ from common.scenario import Scenario
 from ctm.transport import decode, non_finite_field, open_node
 
 FINISH_TIMEOUT_S = 60.0  # how long the controller waits for the plant to end the run
+# The plant's end Event travels at data priority and may overtake the last States (real-time
+# priority): answer what still comes for this long.
+END_GRACE_S = 0.2
 
 
 def state_problem(state: State, dof: int) -> str:
@@ -28,20 +32,34 @@ def state_problem(state: State, dof: int) -> str:
     return f"State {state.seq}: non-finite {field}" if field else ""
 
 
+def run_over(payload: bytes) -> bool:
+    """Whether an Event is the plant's end (or abort) of the run."""
+    event, _ = decode("event", payload)
+    return event is not None and event.source == "plant" and event.kind in ("end", "aborted")
+
+
 def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float = 10.0) -> None:
-    """Serve one run as its controller, until it has answered the run's last State."""
+    """Serve one run as its controller, until it has answered the run's last State or the plant
+    has ended the run (a realtime link may have dropped the last States)."""
     controller = ControllerSide(scenario)
     dof = controller.law.robot.dof
     last = scenario.steps - 1
     encode_torque, encode_telemetry = CODECS["torque"].encode, CODECS["telemetry"].encode
     with open_node("controller", run, scenario.clock.mode, config) as node:
         node.subscribe(node.keys["state"])
+        node.subscribe(node.keys["event"])
         torques, telemetry = node.publisher("torque"), node.publisher("telemetry")
         node.announce()
         node.wait_for(("plant",), peer_timeout)
         node.required = frozenset({"plant"})
-        while True:
-            _, payload, _ = node.next()
+        over_by = None  # once the plant has ended the run: how long its last States may still come
+        while (item := node.next(None if over_by is None else max(0.0, over_by - time.monotonic()))) is not None:
+            kind, payload, _ = item
+            if kind == "event":
+                if over_by is None and run_over(payload):
+                    over_by = time.monotonic() + END_GRACE_S
+                    node.required = frozenset()  # the plant may now leave: the run is over
+                continue
             state, why = decode("state", payload)
             why = why or state_problem(state, dof)
             if why:

@@ -85,7 +85,7 @@ def torque_for(node: Node, plant: PlantSide, out: Outputs, seq: int, timeout: fl
         out.events(plant.t, seq, [plant.gateway.reject(why)])
 
 
-def run_lockstep(node: Node, plant: PlantSide, out: Outputs, progress: Progress, timeout: float) -> int:
+def run_lockstep(node: Node, plant: PlantSide, out: Outputs, progress: Progress, timeout: float) -> dict[str, int]:
     line = DelayLine(plant.delay)
     while not plant.done:
         state = plant.observe()
@@ -94,7 +94,7 @@ def run_lockstep(node: Node, plant: PlantSide, out: Outputs, progress: Progress,
         truth, events = plant.apply(line.push(torque))
         out.truth(truth, events)
         progress(plant.k)
-    return 0
+    return {}
 
 
 def due_torque(node: Node, plant: PlantSide, out: Outputs, due: int) -> tuple[Torque | None, int, int]:
@@ -114,14 +114,15 @@ def due_torque(node: Node, plant: PlantSide, out: Outputs, due: int) -> tuple[To
     return chosen, received, late
 
 
-def run_realtime(node: Node, plant: PlantSide, out: Outputs, progress: Progress) -> int:
-    """The ticks on the wall clock; returns how many Torques arrived too late."""
+def run_realtime(node: Node, plant: PlantSide, out: Outputs, progress: Progress) -> dict[str, int]:
+    """The ticks on the wall clock. Returns how many Torques arrived too late (`late`) and how many
+    ticks the plant itself started more than half a period late (`overrun`: it lost the clock)."""
     period = round(plant.scenario.period * 1e9)
     sys.setswitchinterval(SWITCH_S)
     start = time.perf_counter_ns() + period
-    sent, late = 0, 0
+    sent, late, overrun = 0, 0, 0
     while not plant.done:
-        wait_until(start + plant.k * period)
+        overrun += wait_until(start + plant.k * period) > period // 2
         torque, received, stale = due_torque(node, plant, out, plant.k - 1)
         late += stale
         rtt_us = None if torque is None else (received - sent) / 1e3  # `sent`: State k − 1
@@ -129,7 +130,7 @@ def run_realtime(node: Node, plant: PlantSide, out: Outputs, progress: Progress)
         truth, events = plant.apply(torque)
         out.truth(truth, events)
         progress(plant.k)
-    return late
+    return {"late": late, "overrun": overrun}
 
 
 def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float = 10.0,
@@ -147,13 +148,13 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float
         ticks = Progress(plant.steps, progress)
         try:
             if scenario.clock.mode == "lockstep":
-                late = run_lockstep(node, plant, out, ticks, peer_timeout)
+                loop = run_lockstep(node, plant, out, ticks, peer_timeout)
             else:
-                late = run_realtime(node, plant, out, ticks)
+                loop = run_realtime(node, plant, out, ticks)
         except (PeerError, Stopped) as err:
             node.event(plant.t, "aborted", str(err) or "stopped by a signal", plant.k, dict(plant.gateway.counts))
             raise
         node.required = frozenset()
-        node.event(plant.t, "end", f"{plant.k} ticks", plant.k, {**plant.gateway.counts, "late": late})
+        node.event(plant.t, "end", f"{plant.k} ticks", plant.k, {**plant.gateway.counts, **loop})
         if not node.wait_gone("recorder", FINISH_TIMEOUT_S):
             print(f"plant: the recorder of run {run} did not finish within {FINISH_TIMEOUT_S:g} s", file=sys.stderr)

@@ -64,11 +64,16 @@ def test_realtime_run_reports_round_trips_and_misses(tmp_path: Path) -> None:
     assert result["mode"] == "realtime" and isinstance(result["deadline_misses"], int)
     assert 0 < result["rtt_us"]["p50"] <= result["rtt_us"]["p99"] <= result["rtt_us"]["max"]
     log = read_log(Path(result["mcap"]))
-    assert log.counts["state"] == log.counts["truth"] == 500
+    # Realtime drops a message rather than stall the loop on a full queue: rare on loopback.
+    lost = 500 - log.trace.ticks
+    assert 0 <= lost <= 5 and log.counts["state"] <= 500
     end = next(e for e in log.events if e["kind"] == "end")
     # The last State is sent before its tick's miss can be counted: the end Event has the full count.
-    assert log.trace.misses <= result["deadline_misses"] == end["counts"].get("missed", 0)
-    assert end["counts"].get("missed", 0) == np.isnan(log.trace.rtt_us[1:]).sum()  # a miss has no round trip
+    missed = end["counts"].get("missed", 0)
+    assert log.trace.misses <= result["deadline_misses"] == missed
+    # A miss has no round trip; a tick lost from the log takes its State's round trip with it.
+    no_round_trip = int(np.isnan(log.trace.rtt_us[1:]).sum())
+    assert no_round_trip <= missed <= no_round_trip + lost
 
 
 def test_malformed_messages_are_counted_and_reported_not_fatal(tmp_path: Path) -> None:

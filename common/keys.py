@@ -40,6 +40,11 @@ def data_keys(run: str) -> dict[str, str]:
     return {kind: data_key(run, kind) for kind in MESSAGES}
 
 
+def rearm_key(run: str) -> str:
+    """The plant's queryable that takes its gateway out of the safe state (`ctm arm`)."""
+    return f"{ROOT}/{check_run_id(run)}/rearm"
+
+
 def run_wildcard(run: str) -> str:
     """Everything a run publishes (what the recorder subscribes to)."""
     return f"{ROOT}/{check_run_id(run)}/**"

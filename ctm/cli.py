@@ -150,6 +150,33 @@ def show(result: dict, as_json: bool) -> None:
 
 
 @app.command()
+def arm(
+    run_id: Annotated[str, typer.Argument(metavar="RUN", help="the run id whose plant should leave its safe state")],
+    connect: Annotated[Optional[list[str]], typer.Option("--connect", help="Zenoh endpoint of the run, repeatable")] = None,
+    config: Annotated[Optional[Path], typer.Option("--config", help="Zenoh JSON5 config")] = None,
+    timeout: Annotated[float, typer.Option(help="seconds to wait for the plant's answer")] = 5.0,
+) -> None:
+    """Re-arm a plant's gateway after its watchdog tripped. Exits 0 once re-armed, 1 otherwise."""
+    import zenoh
+
+    from common.keys import KeyExprError, rearm_key
+    from ctm.transport import zenoh_config
+
+    try:
+        key = rearm_key(run_id)
+    except KeyExprError as err:
+        fail(str(err))
+    with zenoh.open(zenoh_config(connect or (), (), config)) as session:
+        replies = list(session.get(key, timeout=timeout))
+    for reply in replies:
+        if reply.ok is not None:
+            console.print(f"{run_id}: {reply.ok.payload.to_bytes().decode()}", highlight=False)
+            raise typer.Exit(0)
+    reasons = [reply.err.payload.to_bytes().decode() for reply in replies]
+    fail(f"{run_id}: " + ("; ".join(reasons) or f"no plant of this run answered within {timeout:g} s"), code=1)
+
+
+@app.command()
 def schema(
     out: Annotated[Optional[Path], typer.Option(help="write one <Name>.json per message here")] = None,
 ) -> None:

@@ -46,6 +46,7 @@ EMBEDDED: dict = {
     },
 }
 ALIVE = "alive"  # inbox tag of a liveliness change, beside the message kinds
+QUERY = "query"  # inbox tag of a query to one of the node's queryables (the payload is the Query)
 POLL_S = 0.2  # how often a blocked loop looks at the stop flag
 
 
@@ -114,6 +115,12 @@ class Node:
     def subscribe(self, key_expr: str) -> None:
         """Deliver the messages under `key_expr` to the inbox, tagged with their kind (or key)."""
         self._declared.append(self.session.declare_subscriber(key_expr, self._on_sample))
+
+    def answer(self, key_expr: str) -> None:
+        """Deliver the queries on `key_expr` to the inbox as (QUERY, query, time); whoever takes
+        one replies to it from its own loop, in a `with query:` block."""
+        self._declared.append(self.session.declare_queryable(
+            key_expr, lambda query: self.inbox.put((QUERY, query, time.perf_counter_ns()))))
 
     def publisher(self, kind: str) -> zenoh.Publisher:
         return self.session.declare_publisher(self.keys[kind], **publisher_options(kind, self.mode))

@@ -219,3 +219,37 @@ def test_a_hung_controller_trips_the_watchdog_into_the_safe_state_in_realtime(tm
     safe = [robot.gravity(trace.q[i]) - scenario.gateway.safe_damping * trace.dq[i] for i in after]
     np.testing.assert_allclose(trace.tau_applied[after], safe, atol=1e-12)
     assert not np.allclose(trace.tau_applied[after], trace.tau[after])
+
+
+def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -> None:
+    scenario = load_scenario("paper-2link", ["duration=8", "clock.mode=realtime"])  # outlasts two CLI starts
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    arm = [sys.executable, "-m", "ctm.cli", "arm", "rearmed", "--connect", endpoint]
+    with tempfile.TemporaryDirectory() as scratch:
+        spec = Path(scratch) / "scenario.json"
+        spec.write_bytes(to_json(scenario))
+        services = Services(commands(spec, "rearmed", tmp_path / "rearmed.mcap", endpoint, 30.0), Path(scratch))
+        try:
+            deadline = time.monotonic() + 60
+            while services.tick < 500 and time.monotonic() < deadline and not services.failed():
+                time.sleep(0.01)
+            nothing = subprocess.run(arm, capture_output=True, text=True, timeout=60)
+            assert nothing.returncode == 1 and "not in the safe state" in nothing.stderr
+            services.procs["controller"].send_signal(signal.SIGSTOP)
+            time.sleep(0.3)
+            services.procs["controller"].send_signal(signal.SIGCONT)
+            armed = subprocess.run(arm, capture_output=True, text=True, timeout=60)
+            assert armed.returncode == 0 and "re-armed at tick" in armed.stdout, armed.stderr
+            for name in ("plant", "controller", "recorder"):
+                assert services.procs[name].wait(timeout=60) == 0, services.tail(name)
+        finally:
+            services.stop()
+    log = read_log(tmp_path / "rearmed.mcap")
+    kinds = [e["kind"] for e in log.events if e["source"] == "plant"]
+    assert kinds.index("watchdog") < kinds.index("rearmed")
+    # Back under control: the last second applies the controller's torques again (held by one tick).
+    trace = log.trace
+    tail = np.flatnonzero(trace.t > scenario.duration - 1.0)
+    commanded = {s: tau for s, tau in zip(trace.seq, trace.tau)}
+    applied_as_sent = [np.allclose(trace.tau_applied[i], commanded.get(trace.seq[i] - 1, np.nan)) for i in tail]
+    assert np.mean(applied_as_sent) > 0.8

@@ -18,11 +18,12 @@ import time
 
 import zenoh
 
+from common.keys import rearm_key
 from common.loop import DelayLine, PlantSide
 from common.messages import CODECS, State, Torque, Truth
 from common.scenario import Scenario
 from ctm.clock import wait_until
-from ctm.transport import Node, PeerError, Stopped, decode, open_node
+from ctm.transport import QUERY, Node, PeerError, Stopped, decode, open_node
 
 PROGRESS_S = 0.5
 # A Torque's arrival is stamped by the Zenoh callback, which needs the GIL: make the loop's
@@ -71,12 +72,26 @@ class Progress:
             self.due = now + PROGRESS_S
 
 
+def rearm(query: zenoh.Query, plant: PlantSide, out: Outputs) -> None:
+    """Answer `ctm arm`: leave the safe state if the gateway is in it, and say what was done."""
+    with query:
+        if plant.gateway.safe:
+            plant.gateway.rearm()
+            out.events(plant.t, plant.k, [("rearmed", f"re-armed at tick {plant.k}")])
+            query.reply(query.key_expr, f"re-armed at tick {plant.k}".encode())
+        else:
+            query.reply_err(f"not in the safe state (tick {plant.k}): nothing to re-arm".encode())
+
+
 def torque_for(node: Node, plant: PlantSide, out: Outputs, seq: int, timeout: float) -> Torque:
     """Lockstep: Torque `seq`. Anything else that arrives meanwhile is rejected and reported."""
     while True:
         item = node.next(timeout)
         if item is None:
             raise PeerError(f"no Torque {seq} from the controller of run {node.run} within {timeout:g} s")
+        if item[0] == QUERY:
+            rearm(item[1], plant, out)
+            continue
         torque, why = decode("torque", item[1])
         if torque is not None and torque.seq != seq:
             why = f"Torque {torque.seq} while Torque {seq} was awaited"
@@ -102,6 +117,9 @@ def due_torque(node: Node, plant: PlantSide, out: Outputs, due: int) -> tuple[To
     arrival time, and how many Torques came too late to be used."""
     chosen, received, late = None, 0, 0
     while (item := node.next(0)) is not None:
+        if item[0] == QUERY:
+            rearm(item[1], plant, out)
+            continue
         torque, why = decode("torque", item[1])
         if torque is None:
             out.events(plant.t, plant.k, [plant.gateway.reject(why)])
@@ -140,6 +158,7 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float
     plant = PlantSide(scenario)
     with open_node("plant", run, scenario.clock.mode, config) as node:
         node.subscribe(node.keys["torque"])
+        node.answer(rearm_key(run))
         out = Outputs(node)
         node.announce()
         node.wait_for(("controller", "recorder"), peer_timeout)

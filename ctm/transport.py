@@ -37,7 +37,13 @@ from common.messages import CODECS, SCHEMA_HASH, Event
 EMBEDDED: dict = {
     "mode": "peer",
     "scouting": {"multicast": {"enabled": False}},  # gossip stays on: it completes the mesh
-    "transport": {"link": {"tx": {"lease": 1000}}},  # a hung peer's token goes within about a second
+    "transport": {"link": {"tx": {
+        "lease": 1000,  # a hung peer's token goes within about a second
+        # Express messages are a batch each; two per queue (the default) overflow whenever the
+        # sending thread is descheduled for a millisecond, and realtime then drops. 16 batches
+        # ride out a 16 ms stall; only a link that stays congested drops.
+        "queue": {"size": {"real_time": 16, "data": 16}},
+    }}},
     "listen": {"endpoints": ["tcp/127.0.0.1:0"]},
     "connect": {
         "endpoints": [],

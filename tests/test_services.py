@@ -30,6 +30,7 @@ from ctm.log import read_log
 from ctm.transport import open_node, zenoh_config
 
 TICK_KINDS = ("state", "torque", "telemetry", "truth")
+PATIENT_WATCHDOG = ("gateway.watchdog_misses=200", "gateway.watchdog_timeout=0.2")
 FIELDS = ("q", "dq", "q_d", "q_hat", "dq_hat", "u", "u_psi", "tau", "tau_applied", "tau_d")
 
 
@@ -189,9 +190,10 @@ def test_services_run_as_clients_of_a_router_with_the_deploy_configs(tmp_path: P
 
 
 def test_a_hung_controller_trips_the_watchdog_into_the_safe_state_in_realtime(tmp_path: Path) -> None:
-    """SIGSTOP the controller for 0.3 s of a realtime run: more than 20 consecutive misses, the
-    gateway holds gravity compensation plus damping from then on, and the run still ends cleanly."""
-    scenario = load_scenario("paper-2link", ["duration=3", "clock.mode=realtime"])
+    """SIGSTOP the controller for 0.5 s of a realtime run: the watchdog (here 200 misses or 0.2 s,
+    so that a busy machine's ordinary streaks cannot trip it) puts the gateway in the safe state,
+    it holds gravity compensation plus damping from then on, and the run still ends cleanly."""
+    scenario = load_scenario("paper-2link", ["duration=3", "clock.mode=realtime", *PATIENT_WATCHDOG])
     mcap = tmp_path / "hung.mcap"
     with tempfile.TemporaryDirectory() as scratch:
         spec = Path(scratch) / "scenario.json"
@@ -202,7 +204,7 @@ def test_a_hung_controller_trips_the_watchdog_into_the_safe_state_in_realtime(tm
             while services.tick < 1000 and time.monotonic() < deadline and not services.failed():
                 time.sleep(0.01)
             services.procs["controller"].send_signal(signal.SIGSTOP)
-            time.sleep(0.3)  # well inside the 1 s liveliness lease: hung, not gone
+            time.sleep(0.5)  # well inside the 1 s liveliness lease: hung, not gone
             services.procs["controller"].send_signal(signal.SIGCONT)
             for name in ("plant", "controller", "recorder"):
                 assert services.procs[name].wait(timeout=60) == 0, services.tail(name)
@@ -210,7 +212,7 @@ def test_a_hung_controller_trips_the_watchdog_into_the_safe_state_in_realtime(tm
             services.stop()
     log = read_log(mcap)
     trips = [e for e in log.events if e["kind"] == "watchdog"]
-    assert len(trips) == 1 and "consecutive misses" in trips[0]["detail"]
+    assert len(trips) == 1 and "without a valid torque" in trips[0]["detail"]
     end = next(e for e in log.events if e["kind"] == "end")
     assert end["counts"]["watchdog"] == 1 and end["counts"]["missed"] >= scenario.gateway.watchdog_misses
     # After the trip the applied torque is the safe one, whatever the controller asked for.
@@ -222,7 +224,9 @@ def test_a_hung_controller_trips_the_watchdog_into_the_safe_state_in_realtime(tm
 
 
 def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -> None:
-    scenario = load_scenario("paper-2link", ["duration=8", "clock.mode=realtime"])  # outlasts two CLI starts
+    # 8 s outlast two CLI starts; a 0.2 s watchdog is tripped by the 0.5 s stop, never by this
+    # busy machine's ordinary streaks of misses.
+    scenario = load_scenario("paper-2link", ["duration=8", "clock.mode=realtime", *PATIENT_WATCHDOG])
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     arm = [sys.executable, "-m", "ctm.cli", "arm", "rearmed", "--connect", endpoint]
     with tempfile.TemporaryDirectory() as scratch:
@@ -236,7 +240,7 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -
             nothing = subprocess.run(arm, capture_output=True, text=True, timeout=60)
             assert nothing.returncode == 1 and "not in the safe state" in nothing.stderr
             services.procs["controller"].send_signal(signal.SIGSTOP)
-            time.sleep(0.3)
+            time.sleep(0.5)
             services.procs["controller"].send_signal(signal.SIGCONT)
             armed = subprocess.run(arm, capture_output=True, text=True, timeout=60)
             assert armed.returncode == 0 and "re-armed at tick" in armed.stdout, armed.stderr

@@ -108,6 +108,11 @@ def json_schema(kind: type[msgspec.Struct]) -> dict:
     return components[kind.__name__]
 
 
+def json_schema_bytes(kind: type[msgspec.Struct]) -> bytes:
+    """`json_schema` as the bytes an MCAP or a Foxglove channel registers."""
+    return json.dumps(json_schema(kind)).encode()
+
+
 def all_schemas() -> dict[str, dict]:
     return {kind.__name__: json_schema(kind) for kind in MESSAGES.values()}
 

@@ -8,11 +8,9 @@ reaches it.
 
 from __future__ import annotations
 
-import json
-
 import foxglove
 
-from common.messages import MESSAGES, json_schema
+from common.messages import MESSAGES, json_schema_bytes
 from ctm.log import topic
 
 
@@ -23,8 +21,7 @@ class LiveView:
         self.channels = {
             kind: foxglove.Channel(
                 topic(kind),
-                schema=foxglove.Schema(name=struct.__name__, encoding="jsonschema",
-                                       data=json.dumps(json_schema(struct)).encode()),
+                schema=foxglove.Schema(name=struct.__name__, encoding="jsonschema", data=json_schema_bytes(struct)),
                 message_encoding="json",
                 context=self.context,
             )

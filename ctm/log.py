@@ -9,7 +9,6 @@ it got.
 from __future__ import annotations
 
 import importlib.metadata
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from struct import error as StructError
@@ -20,7 +19,7 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
 
-from common.messages import MESSAGES, SCHEMA_HASH, json_schema
+from common.messages import MESSAGES, SCHEMA_HASH, json_schema_bytes
 from common.scenario import Scenario, from_json, to_json
 from common.trace import Trace, TraceBuilder
 
@@ -60,8 +59,7 @@ class LogWriter:
         self._encoder = msgspec.json.Encoder()
         self._channels = {}
         for kind, struct in MESSAGES.items():
-            schema = self._writer.register_schema(struct.__name__, "jsonschema",
-                                                  json.dumps(json_schema(struct)).encode())
+            schema = self._writer.register_schema(struct.__name__, "jsonschema", json_schema_bytes(struct))
             self._channels[kind] = self._writer.register_channel(topic(kind), "json", schema)
         self._writer.add_metadata(RUN_METADATA, {
             "run_id": run_id,

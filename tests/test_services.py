@@ -128,41 +128,59 @@ def test_a_failing_service_stops_the_run_and_is_quoted(tmp_path: Path, monkeypat
 
 
 @contextmanager
-def long_run(tmp_path: Path, run: str) -> Iterator[tuple[Services, Path, int]]:
-    """A 60 s lockstep run of paper-2link, yielded once it is past tick 300."""
-    scenario = load_scenario("paper-2link", ["duration=60"])
+def started_run(tmp_path: Path, run: str, scenario, until_tick: int,
+                endpoint: str | None = None) -> Iterator[tuple[Services, Path]]:
+    """The run's three services, started by hand and yielded once the plant is past `until_tick`."""
     mcap = tmp_path / f"{run}.mcap"
     with tempfile.TemporaryDirectory() as scratch:
         spec = Path(scratch) / "scenario.json"
         spec.write_bytes(to_json(scenario))
-        services = Services(commands(spec, run, mcap, f"tcp/127.0.0.1:{free_port()}", 30.0), Path(scratch))
+        endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+        services = Services(commands(spec, run, mcap, endpoint, 30.0), Path(scratch))
         try:
             deadline = time.monotonic() + 60
-            while services.tick < 300 and time.monotonic() < deadline and not services.failed():
-                time.sleep(0.05)
-            yield services, mcap, scenario.steps
+            while services.tick < until_tick and time.monotonic() < deadline and not services.failed():
+                time.sleep(0.01)
+            yield services, mcap
         finally:
             services.stop()
 
 
+def stop_controller_for(services: Services, seconds: float) -> None:
+    """SIGSTOP, then SIGCONT: well inside the 1 s liveliness lease, the controller is hung, not gone."""
+    services.procs["controller"].send_signal(signal.SIGSTOP)
+    time.sleep(seconds)
+    services.procs["controller"].send_signal(signal.SIGCONT)
+
+
+def assert_all_end_cleanly(services: Services) -> None:
+    for name in ("plant", "controller", "recorder"):
+        assert services.procs[name].wait(timeout=60) == 0, services.tail(name)
+
+
+LONG = ("duration=60",)  # a lockstep run that lasts until the test has done its harm
+
+
 def test_recorder_finalises_its_log_on_sigterm(tmp_path: Path) -> None:
-    with long_run(tmp_path, "cut-short") as (services, mcap, steps):
+    scenario = load_scenario("paper-2link", LONG)
+    with started_run(tmp_path, "cut-short", scenario, 300) as (services, mcap):
         services.procs["recorder"].send_signal(signal.SIGTERM)
         assert services.procs["recorder"].wait(timeout=20) == 143
         assert services.procs["plant"].wait(timeout=20) == 1  # its required recorder went away
         assert "the recorder of run cut-short went away" in services.stderr["plant"].read_text()
     log = read_log(mcap)
-    assert log.complete and 300 <= log.trace.ticks < steps
+    assert log.complete and 300 <= log.trace.ticks < scenario.steps
 
 
 def test_a_killed_controller_aborts_the_run_and_the_log_keeps_every_tick_until_then(tmp_path: Path) -> None:
-    with long_run(tmp_path, "no-brain") as (services, mcap, steps):
+    scenario = load_scenario("paper-2link", LONG)
+    with started_run(tmp_path, "no-brain", scenario, 300) as (services, mcap):
         services.procs["controller"].kill()  # SIGKILL: no goodbye, only its liveliness token vanishes
         assert services.procs["plant"].wait(timeout=20) == 1
         assert "the controller of run no-brain went away" in services.stderr["plant"].read_text()
         assert services.procs["recorder"].wait(timeout=20) == 1  # it reports the abort, after finalising
     log = read_log(mcap)
-    assert log.complete and 300 <= log.trace.ticks < steps
+    assert log.complete and 300 <= log.trace.ticks < scenario.steps
     assert [e["kind"] for e in log.events if e["source"] == "plant"][-1] == "aborted"
     assert log.counts["state"] - log.counts["torque"] <= 1  # only the State it was answering may be unanswered
 
@@ -194,22 +212,9 @@ def test_a_hung_controller_trips_the_watchdog_into_the_safe_state_in_realtime(tm
     so that a busy machine's ordinary streaks cannot trip it) puts the gateway in the safe state,
     it holds gravity compensation plus damping from then on, and the run still ends cleanly."""
     scenario = load_scenario("paper-2link", ["duration=3", "clock.mode=realtime", *PATIENT_WATCHDOG])
-    mcap = tmp_path / "hung.mcap"
-    with tempfile.TemporaryDirectory() as scratch:
-        spec = Path(scratch) / "scenario.json"
-        spec.write_bytes(to_json(scenario))
-        services = Services(commands(spec, "hung", mcap, f"tcp/127.0.0.1:{free_port()}", 30.0), Path(scratch))
-        try:
-            deadline = time.monotonic() + 60
-            while services.tick < 1000 and time.monotonic() < deadline and not services.failed():
-                time.sleep(0.01)
-            services.procs["controller"].send_signal(signal.SIGSTOP)
-            time.sleep(0.5)  # well inside the 1 s liveliness lease: hung, not gone
-            services.procs["controller"].send_signal(signal.SIGCONT)
-            for name in ("plant", "controller", "recorder"):
-                assert services.procs[name].wait(timeout=60) == 0, services.tail(name)
-        finally:
-            services.stop()
+    with started_run(tmp_path, "hung", scenario, 1000) as (services, mcap):
+        stop_controller_for(services, 0.5)
+        assert_all_end_cleanly(services)
     log = read_log(mcap)
     trips = [e for e in log.events if e["kind"] == "watchdog"]
     assert len(trips) == 1 and "without a valid torque" in trips[0]["detail"]
@@ -229,26 +234,14 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -
     scenario = load_scenario("paper-2link", ["duration=8", "clock.mode=realtime", *PATIENT_WATCHDOG])
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     arm = [sys.executable, "-m", "ctm.cli", "arm", "rearmed", "--connect", endpoint]
-    with tempfile.TemporaryDirectory() as scratch:
-        spec = Path(scratch) / "scenario.json"
-        spec.write_bytes(to_json(scenario))
-        services = Services(commands(spec, "rearmed", tmp_path / "rearmed.mcap", endpoint, 30.0), Path(scratch))
-        try:
-            deadline = time.monotonic() + 60
-            while services.tick < 500 and time.monotonic() < deadline and not services.failed():
-                time.sleep(0.01)
-            nothing = subprocess.run(arm, capture_output=True, text=True, timeout=60)
-            assert nothing.returncode == 1 and "not in the safe state" in nothing.stderr
-            services.procs["controller"].send_signal(signal.SIGSTOP)
-            time.sleep(0.5)
-            services.procs["controller"].send_signal(signal.SIGCONT)
-            armed = subprocess.run(arm, capture_output=True, text=True, timeout=60)
-            assert armed.returncode == 0 and "re-armed at tick" in armed.stdout, armed.stderr
-            for name in ("plant", "controller", "recorder"):
-                assert services.procs[name].wait(timeout=60) == 0, services.tail(name)
-        finally:
-            services.stop()
-    log = read_log(tmp_path / "rearmed.mcap")
+    with started_run(tmp_path, "rearmed", scenario, 500, endpoint) as (services, mcap):
+        nothing = subprocess.run(arm, capture_output=True, text=True, timeout=60)
+        assert nothing.returncode == 1 and "not in the safe state" in nothing.stderr
+        stop_controller_for(services, 0.5)
+        armed = subprocess.run(arm, capture_output=True, text=True, timeout=60)
+        assert armed.returncode == 0 and "re-armed at tick" in armed.stdout, armed.stderr
+        assert_all_end_cleanly(services)
+    log = read_log(mcap)
     kinds = [e["kind"] for e in log.events if e["source"] == "plant"]
     assert kinds.index("watchdog") < kinds.index("rearmed")
     # Back under control: the last second applies the controller's torques again (held by one tick).

@@ -43,9 +43,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from common.loop import run_inproc
 from common.scenario import Scenario, ScenarioError, load_scenario, to_json
-from common.setup import validate
 from common.statistics import dotted, flatten, group, joint_column, spread
 from ctm.evaluate import evaluate_log
 from ctm.log import LogError, LogWriter
@@ -189,6 +187,9 @@ def mcap_path(out_dir: Path, run_id: str) -> Path:
 
 def record_inproc(scenario: Scenario, path: Path, run_id: str) -> Path:
     """Plant and controller in this process (`run_inproc`), every message into an MCAP."""
+    from common.loop import run_inproc  # the numerical core, loaded by the runs, not by `ctm` itself
+    from common.setup import validate
+
     validate(scenario)  # before the writer: a rejected scenario leaves no file
     writer = LogWriter(path, scenario, run_id)
     # Lockstep has no wall clock: log time is simulated time.

@@ -10,23 +10,22 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Callable, Sequence
+from typing import TYPE_CHECKING, Annotated, Callable, Sequence
 
-import matplotlib
+import numpy as np
+import typer
+from rich.console import Console
+from rich.markup import escape
 
-matplotlib.use("Agg")  # files only: no display on a server or in CI
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import typer  # noqa: E402
-from rich.console import Console  # noqa: E402
-from rich.markup import escape  # noqa: E402
+from common.scenario import to_dict
+from common.statistics import differing, group, joint_column, spread
+from common.trace import Trace
+from ctm.evaluate import evaluate_log, metric_tables
+from ctm.log import LogError
+from ctm.tables import ROWS
 
-from common.scenario import to_dict  # noqa: E402
-from common.statistics import differing, group, joint_column, spread  # noqa: E402
-from common.trace import Trace  # noqa: E402
-from ctm.evaluate import evaluate_log, metric_tables  # noqa: E402
-from ctm.log import LogError  # noqa: E402
-from ctm.tables import ROWS  # noqa: E402
+if TYPE_CHECKING:
+    import matplotlib.pyplot as plt
 
 
 @dataclass(frozen=True)
@@ -69,8 +68,19 @@ def lookup(table: dict, path: str) -> object:
     return table
 
 
+def pyplot():
+    """matplotlib.pyplot on the file-only backend, imported on first use so that `ctm` starts fast."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only: no display on a server or in CI
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def subplot_grid(joints: int, title: str, xlabel: str, ylabel: str) -> tuple[plt.Figure, list[plt.Axes]]:
     """One subplot per joint: a column up to three joints (Fig. 4), two columns beyond (Fig. 7)."""
+    plt = pyplot()
     cols = 1 if joints <= 3 else 2
     rows = math.ceil(joints / cols)
     fig, grid = plt.subplots(rows, cols, figsize=(7.0 if cols == 1 else 11.0, 2.3 * rows + 0.9), sharex=True,
@@ -95,7 +105,7 @@ def save(fig: plt.Figure, axes: list[plt.Axes], path: Path) -> Path:
     fig.tight_layout(rect=(0, 0.04 + 0.025 * math.ceil(len(names) / 5), 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
+    pyplot().close(fig)
     return path
 
 

@@ -244,9 +244,12 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -
     log = read_log(mcap)
     kinds = [e["kind"] for e in log.events if e["source"] == "plant"]
     assert kinds.index("watchdog") < kinds.index("rearmed")
-    # Back under control: the last second applies the controller's torques again (held by one tick).
+    # Back under control: after a 0.1 s catch-up (the torque-rate limit), the plant applies the
+    # controller's torques again, held by one tick.
+    rearmed = next(e["seq"] for e in log.events if e["kind"] == "rearmed")
     trace = log.trace
-    tail = np.flatnonzero(trace.t > scenario.duration - 1.0)
+    after = np.flatnonzero(trace.seq > rearmed + 100)
+    assert after.size >= 1000, f"re-armed at tick {rearmed} of {scenario.steps}: too late to judge"
     commanded = {s: tau for s, tau in zip(trace.seq, trace.tau)}
-    applied_as_sent = [np.allclose(trace.tau_applied[i], commanded.get(trace.seq[i] - 1, np.nan)) for i in tail]
+    applied_as_sent = [np.allclose(trace.tau_applied[i], commanded.get(trace.seq[i] - 1, np.nan)) for i in after]
     assert np.mean(applied_as_sent) > 0.8

@@ -1,0 +1,157 @@
+"""The secured deployment of deploy/secure, end to end on loopback: a router with mutual TLS and an
+access-control list, the three services as its clients, and sessions that try what they may not.
+
+Certificates come from deploy/secure/certs.py; the shipped configs are used as they are, with only
+their relative `certs/` paths pointed at this test's directory and ROUTER_HOST at loopback.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from common.messages import CODECS, Event, Torque
+from common.scenario import load_scenario, to_json
+from ctm.launch import Services, free_port
+from ctm.log import read_log
+from ctm.transport import zenoh_config
+
+SECURE = Path(__file__).resolve().parent.parent / "deploy" / "secure"
+RUN = "guarded"
+FORGED = {"controller": 1_000_000, "recorder": 2_000_000, "intruder": 3_000_000}  # whose key signs: first seq
+
+
+def deployment(root: Path, endpoint: str) -> Path:
+    """Certificates for the router, the services, an operator and an intruder (a CA-signed name no
+    policy knows), and the shipped configs with their `certs/` paths pointed here."""
+    certs = root / "certs"
+    subprocess.run([sys.executable, str(SECURE / "certs.py"), str(certs), "--router-host", "127.0.0.1"],
+                   check=True, stdout=subprocess.DEVNULL)
+    subprocess.run([sys.executable, str(SECURE / "certs.py"), str(certs), "--service", "operator",
+                    "--service", "intruder"], check=True, stdout=subprocess.DEVNULL)
+    for config in SECURE.glob("*.json5"):
+        text = config.read_text().replace('"certs/', f'"{certs}/').replace("tls/ROUTER_HOST:7447", endpoint)
+        (root / config.name).write_text(text)
+    (root / "intruder.json5").write_text((root / "recorder.json5").read_text().replace("recorder", "intruder"))
+    return root
+
+
+def session_of(root: Path, who: str) -> zenoh.Session:
+    return zenoh.open(zenoh_config(file=root / f"{who}.json5"))
+
+
+def without_certificate(root: Path) -> zenoh.Config:
+    """A plain TLS client: it trusts the router, but has nothing to show it."""
+    config = zenoh_config(file=root / "operator.json5")
+    config.insert_json5("transport/link/tls", json.dumps({"root_ca_certificate": str(root / "certs" / "ca.pem")}))
+    return config
+
+
+def signed_by_another_ca(root: Path) -> zenoh.Config:
+    """A controller certificate, with the right name, from a CA the router does not trust."""
+    rogue = root / "rogue"
+    subprocess.run([sys.executable, str(SECURE / "certs.py"), str(rogue), "--service", "controller"], check=True,
+                   stdout=subprocess.DEVNULL)
+    config = zenoh_config(file=root / "controller.json5")
+    config.insert_json5("transport/link/tls/connect_certificate", json.dumps(str(rogue / "controller.pem")))
+    config.insert_json5("transport/link/tls/connect_private_key", json.dumps(str(rogue / "controller-key.pem")))
+    return config
+
+
+def refused(config: zenoh.Config) -> bool:
+    """Whether the router turns this client away (tried for one second, not the configs' 30)."""
+    config.insert_json5("connect/timeout_ms", "1000")
+    try:
+        zenoh.open(config).close()
+    except zenoh.ZError:
+        return True
+    return False
+
+
+def arm_as(root: Path, who: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ctm.cli", "arm", RUN, "--config", str(root / f"{who}.json5"),
+                           "--timeout", "2"], capture_output=True, text=True, timeout=60)
+
+
+def forge_torques(session: zenoh.Session, first_seq: int) -> None:
+    for seq in range(first_seq, first_seq + 3):
+        session.put(f"ctm/{RUN}/torque", CODECS["torque"].encode(Torque(seq, [0.0, 0.0])))
+
+
+def states_heard(session: zenoh.Session, seconds: float) -> int:
+    heard = []
+    with session.declare_subscriber(f"ctm/{RUN}/state", lambda sample: heard.append(sample)):
+        time.sleep(seconds)
+    return len(heard)
+
+
+def service_commands(root: Path, spec: Path, mcap: Path) -> dict[str, list[str]]:
+    serve = [sys.executable, "-m", "ctm.serve"]
+    return {name: [*serve, name, str(spec), "--run", RUN, "--config", str(root / f"{name}.json5"),
+                   "--peer-timeout", "30", *extra]
+            for name, extra in (("plant", ["--progress"]), ("controller", []), ("recorder", ["--out", str(mcap)]))}
+
+
+@pytest.fixture
+def secured_run(tmp_path: Path):
+    """A realtime run of the three services through the secured router, yielded once it ticks."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    root = deployment(tmp_path, endpoint)
+    router = subprocess.Popen([sys.executable, str(SECURE.parent / "router.py"), str(root / "router.json5"),
+                               "--listen", endpoint], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # The watchdog of test_services: this test's own sessions load the machine, and 20 misses in a
+    # row would trip the default one (then the operator's `ctm arm` would re-arm it, not be refused).
+    scenario = load_scenario("paper-2link", ["duration=6", "clock.mode=realtime", "gateway.watchdog_misses=200",
+                                             "gateway.watchdog_timeout=0.2"])
+    mcap = tmp_path / f"{RUN}.mcap"
+    spec = tmp_path / "scenario.json"
+    spec.write_bytes(to_json(scenario))
+    with tempfile.TemporaryDirectory() as scratch:
+        services = Services(service_commands(root, spec, mcap), Path(scratch))
+        try:
+            deadline = time.monotonic() + 60
+            while services.tick < 200 and time.monotonic() < deadline and not services.failed():
+                time.sleep(0.01)
+            assert services.tick >= 200, {name: services.tail(name) for name in services.procs}
+            yield root, services, mcap, scenario
+        finally:
+            services.stop()
+            router.terminate()
+            router.wait(timeout=10)
+
+
+def test_only_the_holders_of_the_right_certificates_can_connect_drive_listen_or_rearm(secured_run) -> None:
+    root, services, mcap, scenario = secured_run
+    assert not refused(zenoh_config(file=root / "operator.json5"))  # the control for the two below
+    assert refused(without_certificate(root)) and refused(signed_by_another_ca(root))
+    with session_of(root, "controller") as stolen_key, session_of(root, "recorder") as listener, \
+            session_of(root, "intruder") as intruder:
+        for who, session in (("controller", stolen_key), ("recorder", listener), ("intruder", intruder)):
+            forge_torques(session, FORGED[who])
+        note = Event(0.0, "recorder", "note", "the recorder's certificate may put events")
+        listener.put(f"ctm/{RUN}/event", CODECS["event"].encode(note))
+        heard = {"recorder": states_heard(listener, 0.3), "intruder": states_heard(intruder, 0.3)}
+    operator, recorder_arms = arm_as(root, "operator"), arm_as(root, "recorder")
+    for name in ("plant", "controller", "recorder"):
+        assert services.procs[name].wait(timeout=60) == 0, services.tail(name)
+
+    log = read_log(mcap)
+    assert log.complete and log.counts["state"] > 0.9 * scenario.steps
+    rejected = " ".join(e["detail"] for e in log.events if e["kind"] == "rejected")
+    # A stolen controller key gets its Torques to the plant (and rejected there, being ahead of time):
+    # the forgery is possible in principle, so its absence below is the ACL's doing.
+    assert f"Torque {FORGED['controller']} ahead" in rejected
+    assert f"Torque {FORGED['recorder']}" not in rejected and f"Torque {FORGED['intruder']}" not in rejected
+    assert any(e["kind"] == "note" for e in log.events)  # the recorder's session was connected all along
+    assert heard["recorder"] > 100 and heard["intruder"] == 0
+    assert operator.returncode == 1 and "not in the safe state" in operator.stderr  # it reached the plant
+    assert recorder_arms.returncode == 1 and "no plant of this run answered" in recorder_arms.stderr
+
+

@@ -22,7 +22,7 @@ from common.keys import rearm_key
 from common.loop import DelayLine, PlantSide
 from common.messages import CODECS, State, Torque, Truth
 from common.scenario import Scenario
-from ctm.clock import wait_until
+from ctm.clock import tighten_timer_slack, wait_until
 from ctm.transport import QUERY, Node, PeerError, Stopped, decode, open_node
 
 PROGRESS_S = 0.5
@@ -137,6 +137,7 @@ def run_realtime(node: Node, plant: PlantSide, out: Outputs, progress: Progress)
     ticks the plant itself started more than half a period late (`overrun`: it lost the clock)."""
     period = round(plant.scenario.period * 1e9)
     sys.setswitchinterval(SWITCH_S)
+    tighten_timer_slack()
     start = time.perf_counter_ns() + period
     sent, late, overrun = 0, 0, 0
     while not plant.done:

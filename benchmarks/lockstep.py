@@ -1,9 +1,9 @@
 """Lockstep throughput over Zenoh against the transport's own limit, measured in the same run.
 
 A lockstep tick is one State → Torque round trip plus the work on both sides, so its rate is
-bounded by the bare zenoh-python ping-pong sent back to back (`pingpong.ping` at an unreachable
-rate) and by the in-process loop (`run_inproc`, no transport). Start-up is taken out by timing a
-short and a long run and using the difference.
+bounded by the bare zenoh-python ping-pong sent back to back (`pingpong.ping` unpaced) and by
+the in-process loop (`run_inproc`, no transport). Start-up is taken out by timing a short and a
+long run and using the difference.
 
     python benchmarks/lockstep.py [--scenario paper-panda6] [--seconds 8]
 """
@@ -42,7 +42,7 @@ def main() -> None:
     args = parser.parse_args()
     inproc_scenario = load_scenario(args.scenario, [f"duration={args.seconds:g}"])
     inproc = inproc_scenario.steps / timed(lambda: run_inproc(inproc_scenario))
-    transport = ping(seconds=0.005, rate=1e6)  # 5000 rounds back to back: the period never waits
+    transport = ping(rate=0.0, count=5000)  # back to back: each ping as soon as the last echo is in
     limit = 1e6 / transport["rtt_us"]["p50"]
     with tempfile.TemporaryDirectory() as out:
         lockstep = lockstep_rate(args.scenario, args.seconds, Path(out))

@@ -36,8 +36,10 @@ def pong(endpoint: str) -> None:
             pub.put(payload)
 
 
-def ping(seconds: float = 10.0, rate: float = 1000.0, size: int = 130) -> dict:
-    """Round trips [µs] of `seconds` × `rate` pings of `size` bytes against a pong process."""
+def ping(seconds: float = 10.0, rate: float = 1000.0, size: int = 130, count: int | None = None) -> dict:
+    """Round trips [µs] of `seconds` × `rate` pings of `size` bytes against a pong process.
+    `rate` 0 sends each ping as soon as the last echo is in (`count` of them): the closed loop's
+    own limit."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with zenoh.open(zenoh_config(listen=[endpoint])) as session:
         echoes = session.declare_subscriber(PONG)
@@ -46,12 +48,15 @@ def ping(seconds: float = 10.0, rate: float = 1000.0, size: int = 130) -> dict:
         peer = subprocess.Popen([sys.executable, __file__, "--pong", endpoint])
         try:
             wait_for_token(alive, peer)
-            rtt = rounds(pub, echoes, int(seconds * rate), round(1e9 / rate), size)
+            began = time.perf_counter()
+            rtt = rounds(pub, echoes, count or int(seconds * rate), round(1e9 / rate) if rate else 0, size)
+            elapsed = time.perf_counter() - began
         finally:
             pub.put(b"")
             peer.wait(timeout=10)
     p50, p99 = np.percentile(rtt, [50, 99])
-    return {"rate_hz": rate, "payload_bytes": size, "rounds": int(rtt.size),
+    return {"rate_hz": rate, "payload_bytes": size, "rounds": int(rtt.size), "achieved_hz": rtt.size / elapsed,
+            "over_period": float(np.mean(rtt > 1e6 / rate)) if rate else 0.0,
             "rtt_us": {"p50": float(p50), "p99": float(p99), "max": float(rtt.max())}}
 
 

@@ -21,6 +21,7 @@ import zenoh
 
 from ctm.clock import wait_until
 from ctm.launch import free_port
+from ctm.scheduling import RT_PRIORITY, realtime_priority
 from ctm.transport import publisher_options, zenoh_config
 
 PING, PONG = "ctm-bench/ping", "ctm-bench/pong"
@@ -36,10 +37,17 @@ def pong(endpoint: str) -> None:
             pub.put(payload)
 
 
-def ping(seconds: float = 10.0, rate: float = 1000.0, size: int = 130, count: int | None = None) -> dict:
+def ping(seconds: float = 10.0, rate: float = 1000.0, size: int = 130, count: int | None = None,
+         rt_priority: int = RT_PRIORITY) -> dict:
     """Round trips [µs] of `seconds` × `rate` pings of `size` bytes against a pong process.
     `rate` 0 sends each ping as soon as the last echo is in (`count` of them): the closed loop's
-    own limit."""
+    own limit. Both sides run at the SCHED_FIFO `rt_priority` of a realtime ctm service, where
+    allowed (the result says whether)."""
+    with realtime_priority(rt_priority) as refused:
+        return {**exchange(seconds, rate, size, count), "sched_fifo": bool(rt_priority) and refused is None}
+
+
+def exchange(seconds: float, rate: float, size: int, count: int | None) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with zenoh.open(zenoh_config(listen=[endpoint])) as session:
         echoes = session.declare_subscriber(PONG)
@@ -87,12 +95,13 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--rate", type=float, default=1000.0)
     parser.add_argument("--size", type=int, default=130, help="payload bytes (a 6-joint State is about 130)")
+    parser.add_argument("--rt-priority", type=int, default=RT_PRIORITY, help="SCHED_FIFO priority (0: none)")
     parser.add_argument("--pong", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.pong:
         pong(args.pong)
     else:
-        print(json.dumps(ping(args.seconds, args.rate, args.size)))
+        print(json.dumps(ping(args.seconds, args.rate, args.size, rt_priority=args.rt_priority)))
 
 
 if __name__ == "__main__":

@@ -117,6 +117,9 @@ def run(
                                                  help="run even if the gains fail the sampled stability check")] = False,
     out: Annotated[Path, typer.Option(help="directory for the MCAP log")] = Path("runs"),
     live: Annotated[Optional[int], typer.Option(help="show the run in Foxglove: WebSocket port (e.g. 8765)")] = None,
+    rt_priority: Annotated[Optional[int], typer.Option(
+        "--rt-priority", min=0, max=99, help="SCHED_FIFO priority of a realtime plant and controller "
+                                              "(default 20 where allowed; 0: normal scheduling)")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
 ) -> None:
     """Run a scenario and print its per-joint metrics."""
@@ -130,7 +133,7 @@ def run(
     chosen = scenario_from_cli(scenario, method, set_, mode, allow_unstable)
     try:
         result = (evaluate(run_inproc(chosen)) if inproc
-                  else run_distributed(chosen, out, progress=not as_json, live=live))
+                  else run_distributed(chosen, out, progress=not as_json, live=live, rt_priority=rt_priority))
     except (ScenarioError, LaunchError) as err:
         fail(str(err))
     show(result, as_json)

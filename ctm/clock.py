@@ -2,22 +2,12 @@
 
 from __future__ import annotations
 
-import ctypes
-import sys
 import time
 
-# Spin, not sleep, for the last 0.2 ms before a deadline: with a 1 µs timer slack, a sleep here
-# overshoots by 40 µs (p50) to 110 µs (p99); Linux's default 50 µs slack doubles that.
+# Spin, not sleep, for the last 0.2 ms before a deadline: with a 1 µs timer slack
+# (ctm.scheduling), a sleep here overshoots by 40 µs (p50) to 110 µs (p99); Linux's default 50 µs
+# slack doubles that.
 SPIN_NS = 200_000
-PR_SET_TIMERSLACK = 29
-
-
-def tighten_timer_slack(ns: int = 1000) -> bool:
-    """Ask Linux to wake this thread's sleeps within `ns` of their time (prctl PR_SET_TIMERSLACK),
-    so that a tick loop can sleep most of a period instead of spinning it. False where unsupported."""
-    if not sys.platform.startswith("linux"):
-        return False
-    return ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, ns, 0, 0, 0) == 0
 
 
 def wait_until(deadline_ns: int) -> int:

@@ -53,12 +53,13 @@ def free_port() -> int:
 
 
 def commands(spec: Path, run_id: str, mcap: Path, endpoint: str, peer_timeout: float,
-             live: int | None = None) -> dict[str, list[str]]:
+             live: int | None = None, rt_priority: int | None = None) -> dict[str, list[str]]:
     serve = [sys.executable, "-m", "ctm.serve"]
     shared = [str(spec), "--run", run_id, "--peer-timeout", f"{peer_timeout:g}"]
+    priority = [] if rt_priority is None else ["--rt-priority", str(rt_priority)]  # None: the services' default
     return {
-        "plant": [*serve, "plant", *shared, "--listen", endpoint, "--progress"],
-        "controller": [*serve, "controller", *shared, "--connect", endpoint],
+        "plant": [*serve, "plant", *shared, "--listen", endpoint, "--progress", *priority],
+        "controller": [*serve, "controller", *shared, "--connect", endpoint, *priority],
         "recorder": [*serve, "recorder", *shared, "--connect", endpoint, "--out", str(mcap),
                      *([] if live is None else ["--live", str(live)])],
     }
@@ -143,11 +144,12 @@ def supervise(services: Services, show: Callable[[int], None], mcap: Path) -> No
 
 def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, run_id: str | None = None,
                     peer_timeout: float = PEER_TIMEOUT_S, endpoint: str | None = None,
-                    live: int | None = None) -> dict:
+                    live: int | None = None, rt_priority: int | None = None) -> dict:
     """Run `scenario` over Zenoh as three processes; its metrics, as `evaluate` gives them, plus `mcap`.
 
     The plant listens on `endpoint` (default: a free loopback port), where others may join the run;
-    with `live`, the recorder serves the run to Foxglove on that WebSocket port as it goes."""
+    with `live`, the recorder serves the run to Foxglove on that WebSocket port as it goes;
+    `rt_priority` sets the realtime plant's and controller's SCHED_FIFO priority (0: none)."""
     validate(scenario)  # a bad scenario is one clear error here, not three services failing
     run_id = check_run_id(run_id or new_run_id(scenario))
     endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
@@ -156,7 +158,7 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
     with tempfile.TemporaryDirectory(prefix="ctm-run-") as scratch:
         spec = Path(scratch) / "scenario.json"
         spec.write_bytes(to_json(scenario))
-        services = Services(commands(spec, run_id, mcap, endpoint, peer_timeout, live), Path(scratch))
+        services = Services(commands(spec, run_id, mcap, endpoint, peer_timeout, live, rt_priority), Path(scratch))
         try:
             with progress_bar(progress, run_id, scenario.steps) as show:
                 supervise(services, show, mcap)

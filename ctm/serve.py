@@ -18,6 +18,7 @@ from rich.markup import escape
 
 from common.keys import KeyExprError, check_run_id
 from common.scenario import Scenario, ScenarioError, from_json, load_scenario
+from ctm.scheduling import RT_PRIORITY, realtime_priority
 
 if TYPE_CHECKING:
     import zenoh
@@ -33,6 +34,8 @@ ListenOpt = Annotated[Optional[list[str]], typer.Option("--listen", help="Zenoh 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="Zenoh JSON5 config (default: $ZENOH_CONFIG, "
                                                                       "else a loopback peer)")]
 TimeoutOpt = Annotated[float, typer.Option("--peer-timeout", help="seconds to wait for the run's other services")]
+PriorityOpt = Annotated[int, typer.Option("--rt-priority", min=0, max=99,
+                                          help="SCHED_FIFO priority in realtime runs (0: normal scheduling)")]
 
 
 def scenario_of(source: str, sets: list[str] | None) -> Scenario:
@@ -47,7 +50,8 @@ def scenario_of(source: str, sets: list[str] | None) -> Scenario:
 
 
 def _serve(service: str, body: Callable[[Scenario, zenoh.Config], None], source: str, sets: list[str] | None,
-           run: str, connect: list[str] | None, listen: list[str] | None, config: Path | None) -> None:
+           run: str, connect: list[str] | None, listen: list[str] | None, config: Path | None,
+           priority: int = 0) -> None:
     """Run `body` with the scenario and Zenoh config; every failure becomes a message and an exit code."""
     import zenoh  # here, not at the top: the rest of `ctm` should not pay for importing it
 
@@ -56,7 +60,13 @@ def _serve(service: str, body: Callable[[Scenario, zenoh.Config], None], source:
     code, message = 0, ""
     try:
         check_run_id(run)
-        body(scenario_of(source, sets), zenoh_config(connect or (), listen or (), config))
+        scenario = scenario_of(source, sets)
+        # Before the session opens: its threads inherit the scheduling.
+        with realtime_priority(priority if scenario.clock.mode == "realtime" else 0) as refused:
+            if refused:
+                err_console.print(f"{service}: SCHED_FIFO refused ({escape(refused)}): normal priority, expect more "
+                                  "deadline misses on a busy machine", highlight=False)
+            body(scenario, zenoh_config(connect or (), listen or (), config))
     except (ScenarioError, KeyExprError, zenoh.ZError) as err:
         code, message = 2, str(err)
     except PeerError as err:
@@ -73,20 +83,23 @@ def _serve(service: str, body: Callable[[Scenario, zenoh.Config], None], source:
 def plant(scenario: ScenarioArg, run: RunOpt, set_: SetOpt = None, connect: ConnectOpt = None,
           listen: ListenOpt = None, config: ConfigOpt = None, peer_timeout: TimeoutOpt = 10.0,
           progress: Annotated[bool, typer.Option(help="print `progress <tick> <ticks>` lines on stdout")] = False,
-          ) -> None:
+          rt_priority: PriorityOpt = RT_PRIORITY) -> None:
     """The simulated plant behind the gateway contract: publishes State and Truth, applies Torque."""
     from services.plant_sim.service import main
 
-    _serve("plant", lambda s, c: main(s, c, run, peer_timeout, progress), scenario, set_, run, connect, listen, config)
+    _serve("plant", lambda s, c: main(s, c, run, peer_timeout, progress), scenario, set_, run, connect, listen, config,
+           rt_priority)
 
 
 @serve.command()
 def controller(scenario: ScenarioArg, run: RunOpt, set_: SetOpt = None, connect: ConnectOpt = None,
-               listen: ListenOpt = None, config: ConfigOpt = None, peer_timeout: TimeoutOpt = 10.0) -> None:
+               listen: ListenOpt = None, config: ConfigOpt = None, peer_timeout: TimeoutOpt = 10.0,
+               rt_priority: PriorityOpt = RT_PRIORITY) -> None:
     """The controller: one Torque and one Telemetry per State."""
     from services.controller.service import main
 
-    _serve("controller", lambda s, c: main(s, c, run, peer_timeout), scenario, set_, run, connect, listen, config)
+    _serve("controller", lambda s, c: main(s, c, run, peer_timeout), scenario, set_, run, connect, listen, config,
+           rt_priority)
 
 
 @serve.command()

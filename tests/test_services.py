@@ -7,6 +7,8 @@ the runs are short and the assertions per run many.
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -235,6 +237,7 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     arm = [sys.executable, "-m", "ctm.cli", "arm", "rearmed", "--connect", endpoint]
     with started_run(tmp_path, "rearmed", scenario, 500, endpoint) as (services, mcap):
+        policies = {name: os.sched_getscheduler(proc.pid) for name, proc in services.procs.items()}
         nothing = subprocess.run(arm, capture_output=True, text=True, timeout=60)
         assert nothing.returncode == 1 and "not in the safe state" in nothing.stderr
         stop_controller_for(services, 0.5)
@@ -253,3 +256,17 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -
     commanded = {s: tau for s, tau in zip(trace.seq, trace.tau)}
     applied_as_sent = [np.allclose(trace.tau_applied[i], commanded.get(trace.seq[i] - 1, np.nan)) for i in after]
     assert np.mean(applied_as_sent) > 0.8
+    # As root, the loop's two ends ran under SCHED_FIFO; the recorder, niced, at normal priority.
+    if os.geteuid() == 0:
+        assert policies == {"plant": os.SCHED_FIFO, "controller": os.SCHED_FIFO, "recorder": os.SCHED_OTHER}
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"), reason="needs root and setpriv")
+def test_a_service_refused_a_realtime_priority_says_so_and_carries_on() -> None:
+    """Without CAP_SYS_NICE (dropped from the bounding set) SCHED_FIFO is refused: a notice, then
+    the service's ordinary work (here: waiting for a plant that never comes)."""
+    out = subprocess.run(["setpriv", "--bounding-set=-sys_nice", sys.executable, "-m", "ctm.serve", "controller",
+                          "paper-2link", "--set", "clock.mode=realtime", "--run", "humble", "--peer-timeout", "1",
+                          "--connect", f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60)
+    assert "controller: SCHED_FIFO refused (Operation not permitted)" in out.stderr
+    assert out.returncode == 1 and "no plant for run humble within 1 s" in out.stderr

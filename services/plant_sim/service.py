@@ -22,7 +22,8 @@ from common.keys import rearm_key
 from common.loop import DelayLine, PlantSide
 from common.messages import CODECS, State, Torque, Truth
 from common.scenario import Scenario
-from ctm.clock import tighten_timer_slack, wait_until
+from ctm.clock import wait_until
+from ctm.scheduling import tighten_timer_slack
 from ctm.transport import QUERY, Node, PeerError, Stopped, decode, open_node
 
 PROGRESS_S = 0.5

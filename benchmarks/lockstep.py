@@ -42,7 +42,8 @@ def main() -> None:
     args = parser.parse_args()
     inproc_scenario = load_scenario(args.scenario, [f"duration={args.seconds:g}"])
     inproc = inproc_scenario.steps / timed(lambda: run_inproc(inproc_scenario))
-    transport = ping(rate=0.0, count=5000)  # back to back: each ping as soon as the last echo is in
+    # Back to back, each ping as soon as the last echo is in; at normal priority, as lockstep runs.
+    transport = ping(rate=0.0, count=5000, rt_priority=0)
     limit = 1e6 / transport["rtt_us"]["p50"]
     with tempfile.TemporaryDirectory() as out:
         lockstep = lockstep_rate(args.scenario, args.seconds, Path(out))

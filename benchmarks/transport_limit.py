@@ -10,7 +10,8 @@ the scenario gives the ctm loop's round trip, reported as a ratio to the paced p
 scenario's rate and the smallest payload (the size class of its State).
 
     python benchmarks/transport_limit.py [--seconds 2] [--sizes 130,1024,16384,65536]
-                                         [--rates 1000,2000,5000] [--scenario paper-panda6] [--json]
+                                         [--rates 1000,2000,5000] [--scenario paper-panda6]
+                                         [--rt-priority 20] [--json]
 """
 
 from __future__ import annotations
@@ -24,22 +25,23 @@ from rich.table import Table
 
 from common.scenario import load_scenario
 from ctm.launch import run_distributed
+from ctm.scheduling import RT_PRIORITY
 from pingpong import ping
 
 CLOSED_LOOP_ROUNDS = 5000
 
 
-def sweep(sizes: list[int], rates: list[float], seconds: float) -> list[dict]:
+def sweep(sizes: list[int], rates: list[float], seconds: float, rt_priority: int) -> list[dict]:
     rows = []
     for size in sizes:
-        rows.append(ping(size=size, rate=0.0, count=CLOSED_LOOP_ROUNDS))
-        rows += [ping(seconds, rate, size) for rate in rates]
+        rows.append(ping(size=size, rate=0.0, count=CLOSED_LOOP_ROUNDS, rt_priority=rt_priority))
+        rows += [ping(seconds, rate, size, rt_priority=rt_priority) for rate in rates]
     return rows
 
 
-def loop_against(rows: list[dict], scenario_name: str, seconds: float, out: Path) -> dict:
+def loop_against(rows: list[dict], scenario_name: str, seconds: float, out: Path, rt_priority: int) -> dict:
     scenario = load_scenario(scenario_name, [f"duration={seconds:g}", "clock.mode=realtime"])
-    run = run_distributed(scenario, out)
+    run = run_distributed(scenario, out, rt_priority=rt_priority)
     smallest = min(r["payload_bytes"] for r in rows)
     baseline = next(r for r in rows if r["rate_hz"] == scenario.clock.rate and r["payload_bytes"] == smallest)
     return {"scenario": scenario_name, "ticks": run["steps"], "deadline_misses": run["deadline_misses"],
@@ -48,7 +50,8 @@ def loop_against(rows: list[dict], scenario_name: str, seconds: float, out: Path
 
 
 def table(rows: list[dict]) -> Table:
-    table = Table(title="bare zenoh-python ping-pong on loopback")
+    fifo = rows[0]["sched_fifo"]
+    table = Table(title=f"bare zenoh-python ping-pong on loopback, {'SCHED_FIFO' if fifo else 'normal scheduling'}")
     for column in ("payload [B]", "rate", "achieved [Hz]", "p50 [µs]", "p99 [µs]", "max [µs]", "over period"):
         table.add_column(column, justify="right")
     for r in rows:
@@ -66,10 +69,13 @@ def main() -> None:
     parser.add_argument("--rates", default="1000,2000,5000")
     parser.add_argument("--scenario", default="paper-panda6")
     parser.add_argument("--out", type=Path, default=Path("runs/benchmarks"))
+    parser.add_argument("--rt-priority", type=int, default=RT_PRIORITY,
+                        help="SCHED_FIFO priority of every process measured (0: normal scheduling)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    rows = sweep([int(s) for s in args.sizes.split(",")], [float(r) for r in args.rates.split(",")], args.seconds)
-    loop = loop_against(rows, args.scenario, args.seconds, args.out)
+    rows = sweep([int(s) for s in args.sizes.split(",")], [float(r) for r in args.rates.split(",")], args.seconds,
+                 args.rt_priority)
+    loop = loop_against(rows, args.scenario, args.seconds, args.out, args.rt_priority)
     if args.json:
         print(json.dumps({"pingpong": rows, "loop": loop}, indent=2))
         return

@@ -75,9 +75,11 @@ def refused(config: zenoh.Config) -> bool:
     return False
 
 
-def arm_as(root: Path, who: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ctm.cli", "arm", RUN, "--config", str(root / f"{who}.json5"),
-                           "--timeout", "2"], capture_output=True, text=True, timeout=60)
+def arm_as(root: Path, who: str) -> subprocess.Popen:
+    """`ctm arm` with `who`'s certificate, started now: the run lasts seconds, and two CLI starts,
+    TLS handshakes and a 2 s wait in a row could outlast it on a loaded machine."""
+    return subprocess.Popen([sys.executable, "-m", "ctm.cli", "arm", RUN, "--config", str(root / f"{who}.json5"),
+                             "--timeout", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def forge_torques(session: zenoh.Session, first_seq: int) -> None:
@@ -129,8 +131,7 @@ def secured_run(tmp_path: Path):
 
 def test_only_the_holders_of_the_right_certificates_can_connect_drive_listen_or_rearm(secured_run) -> None:
     root, services, mcap, scenario = secured_run
-    assert not refused(zenoh_config(file=root / "operator.json5"))  # the control for the two below
-    assert refused(without_certificate(root)) and refused(signed_by_another_ca(root))
+    operator, recorder_arms = arm_as(root, "operator"), arm_as(root, "recorder")
     with session_of(root, "controller") as stolen_key, session_of(root, "recorder") as listener, \
             session_of(root, "intruder") as intruder:
         for who, session in (("controller", stolen_key), ("recorder", listener), ("intruder", intruder)):
@@ -138,9 +139,12 @@ def test_only_the_holders_of_the_right_certificates_can_connect_drive_listen_or_
         note = Event(0.0, "recorder", "note", "the recorder's certificate may put events")
         listener.put(f"ctm/{RUN}/event", CODECS["event"].encode(note))
         heard = {"recorder": states_heard(listener, 0.3), "intruder": states_heard(intruder, 0.3)}
-    operator, recorder_arms = arm_as(root, "operator"), arm_as(root, "recorder")
+    operator_err, recorder_err = (arm.communicate(timeout=60)[1] for arm in (operator, recorder_arms))
     for name in ("plant", "controller", "recorder"):
         assert services.procs[name].wait(timeout=60) == 0, services.tail(name)
+    # The router outlives the run: who may connect at all is asked of it alone.
+    assert not refused(zenoh_config(file=root / "operator.json5"))  # the control for the two below
+    assert refused(without_certificate(root)) and refused(signed_by_another_ca(root))
 
     log = read_log(mcap)
     assert log.complete and log.counts["state"] > 0.9 * scenario.steps
@@ -151,7 +155,7 @@ def test_only_the_holders_of_the_right_certificates_can_connect_drive_listen_or_
     assert f"Torque {FORGED['recorder']}" not in rejected and f"Torque {FORGED['intruder']}" not in rejected
     assert any(e["kind"] == "note" for e in log.events)  # the recorder's session was connected all along
     assert heard["recorder"] > 100 and heard["intruder"] == 0
-    assert operator.returncode == 1 and "not in the safe state" in operator.stderr  # it reached the plant
-    assert recorder_arms.returncode == 1 and "no plant of this run answered" in recorder_arms.stderr
+    assert operator.returncode == 1 and "not in the safe state" in operator_err  # it reached the plant
+    assert recorder_arms.returncode == 1 and "no plant of this run answered" in recorder_err
 
 

@@ -26,6 +26,7 @@ from common.loop import run_inproc
 from common.messages import CODECS, State, Torque
 from common.metrics import evaluate
 from common.robots import load_robot
+from common.setup import gateway_of
 from common.scenario import ScenarioError, load_scenario, to_json
 from ctm.launch import LaunchError, Services, commands, free_port, run_distributed
 from ctm.log import read_log
@@ -247,15 +248,27 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -
     log = read_log(mcap)
     kinds = [e["kind"] for e in log.events if e["source"] == "plant"]
     assert kinds.index("watchdog") < kinds.index("rearmed")
-    # Back under control: after a 0.1 s catch-up (the torque-rate limit), the plant applies the
-    # controller's torques again, held by one tick.
+    # Back under control: from the next tick on, the plant applies the controller's torques again
+    # (held by one tick), through the gateway's torque and rate clamps, which shape the catch-up
+    # from the safe torque (up to ~0.8 s seen, as far as the arm drifted while safe).
     rearmed = next(e["seq"] for e in log.events if e["kind"] == "rearmed")
     trace = log.trace
-    after = np.flatnonzero(trace.seq > rearmed + 100)
+    after = np.flatnonzero(trace.seq > rearmed)
     assert after.size >= 1000, f"re-armed at tick {rearmed} of {scenario.steps}: too late to judge"
-    commanded = {s: tau for s, tau in zip(trace.seq, trace.tau)}
-    applied_as_sent = [np.allclose(trace.tau_applied[i], commanded.get(trace.seq[i] - 1, np.nan)) for i in after]
-    assert np.mean(applied_as_sent) > 0.8
+    limits = gateway_of(scenario, load_robot("two-link"), trace.q[0]).limits
+    step = limits.rate * scenario.period
+    commanded = dict(zip(trace.seq, trace.tau))
+    applied = dict(zip(trace.seq, trace.tau_applied))
+
+    def follows_the_controller(seq: int) -> bool:
+        held = applied.get(seq - 1, np.nan)
+        through = np.clip(np.clip(commanded.get(seq - 1, np.nan), -limits.torque, limits.torque), held - step, held + step)
+        return np.allclose(applied[seq], through)
+
+    tripped = next(e["seq"] for e in log.events if e["kind"] == "watchdog")
+    while_safe = trace.seq[(trace.seq > tripped) & (trace.seq <= rearmed)]
+    assert np.mean([follows_the_controller(s) for s in while_safe]) < 0.2  # the check tells the two apart
+    assert np.mean([follows_the_controller(s) for s in trace.seq[after]]) > 0.8
     # As root, the loop's two ends ran under SCHED_FIFO; the recorder, niced, at normal priority.
     if os.geteuid() == 0:
         assert policies == {"plant": os.SCHED_FIFO, "controller": os.SCHED_FIFO, "recorder": os.SCHED_OTHER}

@@ -248,13 +248,16 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -
     log = read_log(mcap)
     kinds = [e["kind"] for e in log.events if e["source"] == "plant"]
     assert kinds.index("watchdog") < kinds.index("rearmed")
-    # Back under control: from the next tick on, the plant applies the controller's torques again
-    # (held by one tick), through the gateway's torque and rate clamps, which shape the catch-up
-    # from the safe torque (up to ~0.8 s seen, as far as the arm drifted while safe).
+    # Back under control: from the next tick on, each Torque that arrives in time (its round trip
+    # was measured) is applied, held by one tick, through the gateway's torque and rate clamps,
+    # which shape the catch-up from the safe torque (up to ~0.8 s seen). A late one is held by
+    # contract: those ticks prove nothing either way, and on a loaded machine they are many.
     rearmed = next(e["seq"] for e in log.events if e["kind"] == "rearmed")
+    tripped = next(e["seq"] for e in log.events if e["kind"] == "watchdog")
     trace = log.trace
-    after = np.flatnonzero(trace.seq > rearmed)
-    assert after.size >= 1000, f"re-armed at tick {rearmed} of {scenario.steps}: too late to judge"
+    in_time = trace.seq[np.isfinite(trace.rtt_us)]
+    after, while_safe = in_time[in_time > rearmed], in_time[(in_time > tripped) & (in_time <= rearmed)]
+    assert after.size >= 500, f"re-armed at tick {rearmed} of {scenario.steps}, {after.size} torques in time after"
     limits = gateway_of(scenario, load_robot("two-link"), trace.q[0]).limits
     step = limits.rate * scenario.period
     commanded = dict(zip(trace.seq, trace.tau))
@@ -265,10 +268,8 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -
         through = np.clip(np.clip(commanded.get(seq - 1, np.nan), -limits.torque, limits.torque), held - step, held + step)
         return np.allclose(applied[seq], through)
 
-    tripped = next(e["seq"] for e in log.events if e["kind"] == "watchdog")
-    while_safe = trace.seq[(trace.seq > tripped) & (trace.seq <= rearmed)]
-    assert np.mean([follows_the_controller(s) for s in while_safe]) < 0.2  # the check tells the two apart
-    assert np.mean([follows_the_controller(s) for s in trace.seq[after]]) > 0.8
+    assert np.mean([follows_the_controller(s) for s in while_safe]) < 0.1  # the check tells the two apart
+    assert all(follows_the_controller(s) for s in after)
     # As root, the loop's two ends ran under SCHED_FIFO; the recorder, niced, at normal priority.
     if os.geteuid() == 0:
         assert policies == {"plant": os.SCHED_FIFO, "controller": os.SCHED_FIFO, "recorder": os.SCHED_OTHER}

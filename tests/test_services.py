@@ -185,7 +185,10 @@ def test_a_killed_controller_aborts_the_run_and_the_log_keeps_every_tick_until_t
     log = read_log(mcap)
     assert log.complete and 300 <= log.trace.ticks < scenario.steps
     assert [e["kind"] for e in log.events if e["source"] == "plant"][-1] == "aborted"
-    assert log.counts["state"] - log.counts["torque"] <= 1  # only the State it was answering may be unanswered
+    # Every tick the plant made is logged, up to the State the controller died answering; its last
+    # Torque may have reached the plant and not the recorder, a separate link (seen with both cores hogged).
+    assert log.counts["truth"] == log.trace.ticks == log.counts["state"] - 1
+    assert log.counts["truth"] - 1 <= log.counts["torque"] <= log.counts["truth"]
 
 
 def test_services_run_as_clients_of_a_router_with_the_deploy_configs(tmp_path: Path) -> None:

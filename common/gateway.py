@@ -23,6 +23,14 @@ class Limits:
     watchdog_misses: int
     watchdog_timeout: float  # [s]
 
+    def clamp(self, tau: np.ndarray, held: np.ndarray, period: float) -> np.ndarray:
+        """`tau` within the torque limits and within rate · period of the torque `held` until now."""
+        clamped = np.clip(tau, -self.torque, self.torque)
+        if self.rate > 0.0:
+            step = self.rate * period
+            clamped = np.clip(clamped, held - step, held + step)
+        return clamped
+
 
 @dataclass
 class Decision:
@@ -44,10 +52,7 @@ class Gateway:
         self.safe = False
 
     def _clamp(self, tau: np.ndarray) -> np.ndarray:
-        clamped = np.clip(tau, -self.limits.torque, self.limits.torque)
-        if self.limits.rate > 0.0:
-            step = self.limits.rate * self.period
-            clamped = np.clip(clamped, self.held - step, self.held + step)
+        clamped = self.limits.clamp(tau, self.held, self.period)
         if not np.array_equal(clamped, tau):
             self.counts["clamped"] += 1
         return clamped

@@ -26,8 +26,8 @@ from common.loop import run_inproc
 from common.messages import CODECS, State, Torque
 from common.metrics import evaluate
 from common.robots import load_robot
-from common.setup import gateway_of
 from common.scenario import ScenarioError, load_scenario, to_json
+from common.setup import gateway_of
 from ctm.launch import LaunchError, Services, commands, free_port, run_distributed
 from ctm.log import read_log
 from ctm.transport import open_node, zenoh_config
@@ -262,13 +262,11 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -
     after, while_safe = in_time[in_time > rearmed], in_time[(in_time > tripped) & (in_time <= rearmed)]
     assert after.size >= 500, f"re-armed at tick {rearmed} of {scenario.steps}, {after.size} torques in time after"
     limits = gateway_of(scenario, load_robot("two-link"), trace.q[0]).limits
-    step = limits.rate * scenario.period
     commanded = dict(zip(trace.seq, trace.tau))
     applied = dict(zip(trace.seq, trace.tau_applied))
 
     def follows_the_controller(seq: int) -> bool:
-        held = applied.get(seq - 1, np.nan)
-        through = np.clip(np.clip(commanded.get(seq - 1, np.nan), -limits.torque, limits.torque), held - step, held + step)
+        through = limits.clamp(commanded.get(seq - 1, np.nan), applied.get(seq - 1, np.nan), scenario.period)
         return np.allclose(applied[seq], through)
 
     assert np.mean([follows_the_controller(s) for s in while_safe]) < 0.1  # the check tells the two apart

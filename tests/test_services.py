@@ -185,10 +185,13 @@ def test_a_killed_controller_aborts_the_run_and_the_log_keeps_every_tick_until_t
     log = read_log(mcap)
     assert log.complete and 300 <= log.trace.ticks < scenario.steps
     assert [e["kind"] for e in log.events if e["source"] == "plant"][-1] == "aborted"
-    # Every tick the plant made is logged, up to the State the controller died answering; its last
-    # Torque may have reached the plant and not the recorder, a separate link (seen with both cores hogged).
-    assert log.counts["truth"] == log.trace.ticks == log.counts["state"] - 1
-    assert log.counts["truth"] - 1 <= log.counts["torque"] <= log.counts["truth"]
+    # Every tick the plant made is logged, up to the State the controller died answering. The
+    # controller's last Torque may have reached the plant and not the recorder (a separate link), and
+    # its last Telemetry, put after that Torque, may not have left at all: seen in CI and with both
+    # cores hogged. So what the controller sent may lag the plant's channels by one tick, no more.
+    assert log.counts["truth"] == log.counts["state"] - 1
+    for controller_count in (log.counts["torque"], log.counts["telemetry"], log.trace.ticks):
+        assert log.counts["truth"] - 1 <= controller_count <= log.counts["truth"]
 
 
 def test_services_run_as_clients_of_a_router_with_the_deploy_configs(tmp_path: Path) -> None:

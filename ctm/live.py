@@ -17,7 +17,7 @@ from ctm.log import topic
 class LiveView:
     def __init__(self, port: int, host: str = "127.0.0.1") -> None:
         self.context = foxglove.Context()
-        self.server = foxglove.start_server(name="ctm", host=host, port=port, context=self.context)
+        # Channels first: a client that connects at once is then told of all of them in one go.
         self.channels = {
             kind: foxglove.Channel(
                 topic(kind),
@@ -27,6 +27,7 @@ class LiveView:
             )
             for kind, struct in MESSAGES.items()
         }
+        self.server = foxglove.start_server(name="ctm", host=host, port=port, context=self.context)
 
     def log(self, kind: str, data: bytes, log_time_ns: int) -> None:
         """Forward one JSON-encoded message, as the MCAP got it."""

@@ -34,11 +34,11 @@ def test_a_foxglove_client_receives_the_runs_states_live(tmp_path: Path) -> None
     try:
         with connect_when_up(f"ws://127.0.0.1:{port}") as ws:
             channels: dict[str, dict] = {}
-            while "/state" not in channels:
+            expected = {"/state", "/torque", "/telemetry", "/truth", "/event"}
+            while not expected <= set(channels):  # one advertise frame or several, as the server pleases
                 frame = ws.recv(timeout=30)
                 if isinstance(frame, str) and json.loads(frame).get("op") == "advertise":
                     channels.update({c["topic"]: c for c in json.loads(frame)["channels"]})
-            assert {"/state", "/torque", "/telemetry", "/truth", "/event"} <= set(channels)
             assert json.loads(channels["/state"]["schema"])["type"] == "object"
             ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": channels["/state"]["id"]}]}))
             while not isinstance(frame := ws.recv(timeout=30), bytes) or frame[0] != MESSAGE_DATA:

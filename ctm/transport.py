@@ -178,6 +178,13 @@ class Node:
             if deadline is not None and time.monotonic() >= deadline and self.inbox.empty():
                 return None
 
+    def received(self) -> list[Received]:
+        """The data messages already in, oldest first, without waiting or looking at liveliness:
+        what a service that is told to stop still owes its output."""
+        items = [*self._held, *(self.inbox.get_nowait() for _ in range(self.inbox.qsize()))]
+        self._held.clear()
+        return [item for item in items if item[0] not in (ALIVE, QUERY)]
+
     def wait_for(self, services: Sequence[str], timeout: float) -> None:
         """Return once every one of `services` is alive; PeerError naming the missing after `timeout` s.
         Data that arrives meanwhile is kept for `next`."""

@@ -4,8 +4,9 @@ It announces itself only once it sees the plant and the controller, that is once
 to each (peers do not forward for each other), so the plant's tick 0 finds it subscribed to
 both. It finalises the log when the plant's end (or abort) Event has come and every State,
 Torque, Telemetry and Truth of the announced ticks is in, or GRACE_S after that Event; on
-SIGTERM or SIGINT too. A message it cannot decode, or one with a NaN that the JSON log cannot
-carry, goes into the log as an Event instead: never a crash, never a log that cannot be read.
+SIGTERM or SIGINT too, once it has written what had already arrived. A message it cannot
+decode, or one with a NaN that the JSON log cannot carry, goes into the log as an Event
+instead: never a crash, never a log that cannot be read.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from common.messages import CODECS, Event
 from common.scenario import Scenario
 from ctm.live import LiveView
 from ctm.log import LogWriter
-from ctm.transport import Node, PeerError, decode, non_finite_field, open_node
+from ctm.transport import Node, PeerError, Received, Stopped, decode, non_finite_field, open_node
 
 GRACE_S = 2.0
 # The recorder is off the loop's path and its inbox is unbounded: on a small machine, let the
@@ -44,23 +45,41 @@ def finished(writer: LogWriter, closing: Event, finish_by: float) -> bool:
     return time.monotonic() >= finish_by or all(writer.counts[kind] >= closing.seq for kind in TICK_KINDS)
 
 
+class Recording:
+    """Writes arrivals to the log (and the live view), and notes the plant's closing Event."""
+
+    def __init__(self, writer: LogWriter, live: LiveView | None) -> None:
+        self.writer, self.live = writer, live
+        self.to_wall = time.time_ns() - time.perf_counter_ns()  # MCAP log times are wall clock, arrivals monotonic
+        self.closing: Event | None = None
+
+    def write(self, item: Received) -> None:
+        kind, message = loggable(item[0], item[1])
+        log_time = item[2] + self.to_wall
+        data = self.writer.write(kind, message, log_time)
+        if self.live is not None:
+            self.live.log(kind, data, log_time)
+        if kind == "event" and message.source == "plant" and message.kind in ("end", "aborted"):
+            self.closing = message
+
+
 def record(node: Node, writer: LogWriter, live: LiveView | None = None) -> Event:
     """Write messages (and show them live) until the run is over and complete; returns the
-    plant's closing Event."""
-    to_wall = time.time_ns() - time.perf_counter_ns()  # MCAP log times are wall clock, arrivals monotonic
-    closing, finish_by = None, float("inf")
-    while closing is None or not finished(writer, closing, finish_by):
-        item = node.next(None if closing is None else max(0.0, finish_by - time.monotonic()))
-        if item is None:
-            continue
-        kind, message = loggable(item[0], item[1])
-        data = writer.write(kind, message, item[2] + to_wall)
-        if live is not None:
-            live.log(kind, data, item[2] + to_wall)
-        if kind == "event" and message.source == "plant" and message.kind in ("end", "aborted"):
-            closing, finish_by = message, time.monotonic() + GRACE_S
-            node.required = frozenset()
-    return closing
+    plant's closing Event. Stopped or left, it first writes what had already arrived."""
+    recording, finish_by = Recording(writer, live), float("inf")
+    try:
+        while recording.closing is None or not finished(writer, recording.closing, finish_by):
+            item = node.next(None if recording.closing is None else max(0.0, finish_by - time.monotonic()))
+            if item is None:
+                continue
+            recording.write(item)
+            if recording.closing is not None and finish_by == float("inf"):
+                finish_by, node.required = time.monotonic() + GRACE_S, frozenset()
+    except (Stopped, PeerError):  # a signal, or the plant gone: what had arrived is still the run's
+        for item in node.received():
+            recording.write(item)
+        raise
+    return recording.closing
 
 
 def main(scenario: Scenario, config: zenoh.Config, run: str, out: Path, peer_timeout: float = 10.0,

@@ -153,6 +153,16 @@ def run_realtime(node: Node, plant: PlantSide, out: Outputs, progress: Progress)
     return {"late": late, "overrun": overrun}
 
 
+def leave_after_the_recorder(node: Node) -> None:
+    """Wait until the recorder has finalised the log (it leaves then), so that it gets the closing
+    Event: the removal of this plant's token can overtake the Event on the way, and a recorder
+    that saw its plant go first would finalise without it (seen, after a killed controller). A
+    signal that stopped the run is not held against the wait; a second one cuts it short."""
+    node.required, node.stopping = frozenset(), False
+    if not node.wait_gone("recorder", FINISH_TIMEOUT_S):
+        print(f"plant: the recorder of run {node.run} did not finish within {FINISH_TIMEOUT_S:g} s", file=sys.stderr)
+
+
 def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float = 10.0,
          progress: bool = False) -> None:
     """Serve one run as its plant. `peer_timeout` bounds the wait for the controller and the
@@ -174,8 +184,7 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float
                 loop = run_realtime(node, plant, out, ticks)
         except (PeerError, Stopped) as err:
             node.event(plant.t, "aborted", str(err) or "stopped by a signal", plant.k, dict(plant.gateway.counts))
+            leave_after_the_recorder(node)
             raise
-        node.required = frozenset()
         node.event(plant.t, "end", f"{plant.k} ticks", plant.k, {**plant.gateway.counts, **loop})
-        if not node.wait_gone("recorder", FINISH_TIMEOUT_S):
-            print(f"plant: the recorder of run {run} did not finish within {FINISH_TIMEOUT_S:g} s", file=sys.stderr)
+        leave_after_the_recorder(node)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
@@ -169,8 +170,13 @@ def arm(
         key = rearm_key(run_id)
     except KeyExprError as err:
         fail(str(err))
+    deadline = time.monotonic() + timeout
     with zenoh.open(zenoh_config(connect or (), (), config)) as session:
-        replies = list(session.get(key, timeout=timeout))
+        # A new session learns of the plant's queryable a moment after it connects (long, on a
+        # loaded machine), and a get that matches no queryable returns at once: ask until answered.
+        while not (replies := list(session.get(key, timeout=max(deadline - time.monotonic(), 0.01)))) \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)
     for reply in replies:
         if reply.ok is not None:
             console.print(f"{run_id}: {reply.ok.payload.to_bytes().decode()}", highlight=False)

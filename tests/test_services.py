@@ -21,7 +21,9 @@ from typing import Iterator
 
 import numpy as np
 import pytest
+import zenoh
 
+from common.keys import rearm_key
 from common.loop import run_inproc
 from common.messages import CODECS, State, Torque
 from common.metrics import evaluate
@@ -238,6 +240,21 @@ def test_a_hung_controller_trips_the_watchdog_into_the_safe_state_in_realtime(tm
     safe = [robot.gravity(trace.q[i]) - scenario.gateway.safe_damping * trace.dq[i] for i in after]
     np.testing.assert_allclose(trace.tau_applied[after], safe, atol=1e-12)
     assert not np.allclose(trace.tau_applied[after], trace.tau[after])
+
+
+def test_ctm_arm_asks_until_the_plant_is_known_to_its_new_session() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with zenoh.open(zenoh_config(listen=[endpoint], env={})) as plant_side:
+        arm = subprocess.Popen([sys.executable, "-m", "ctm.cli", "arm", "late", "--connect", endpoint,
+                                "--timeout", "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 30
+        while not list(plant_side.info.peers_zid()) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.5)  # its first get has found no queryable by now: a single get would have failed
+        answer = plant_side.declare_queryable(rearm_key("late"), lambda query: query.reply(query.key_expr, "re-armed"))
+        out, err = arm.communicate(timeout=60)
+        answer.undeclare()
+    assert arm.returncode == 0 and "late: re-armed" in out, err
 
 
 def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -> None:

@@ -180,6 +180,19 @@ def test_recorder_finalises_its_log_on_sigterm(tmp_path: Path) -> None:
     assert np.array_equal(log.trace.seq, np.arange(log.trace.ticks))
 
 
+def test_a_killed_recorder_leaves_a_log_readable_up_to_its_last_flush(tmp_path: Path) -> None:
+    scenario = load_scenario("paper-2link", LONG)
+    with started_run(tmp_path, "no-scribe", scenario, 1500) as (services, mcap):
+        services.procs["recorder"].kill()  # SIGKILL: no footer, no summary, the open chunk lost
+        assert services.procs["plant"].wait(timeout=20) == 1
+        assert "the recorder of run no-scribe went away" in services.stderr["plant"].read_text()
+    log = read_log(mcap)
+    assert not log.complete and "truncated" in log.warning
+    # ~6000 messages in by tick 1500, a chunk ended every 1000: all but the last few hundred ticks.
+    assert 500 <= log.trace.ticks < scenario.steps
+    assert np.array_equal(log.trace.seq, np.arange(log.trace.ticks))
+
+
 def test_a_killed_controller_aborts_the_run_and_the_log_keeps_every_tick_until_then(tmp_path: Path) -> None:
     scenario = load_scenario("paper-2link", LONG)
     with started_run(tmp_path, "no-brain", scenario, 300) as (services, mcap):

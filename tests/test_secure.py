@@ -75,11 +75,11 @@ def refused(config: zenoh.Config) -> bool:
     return False
 
 
-def arm_as(root: Path, who: str) -> subprocess.Popen:
+def arm_as(root: Path, who: str, timeout: float) -> subprocess.Popen:
     """`ctm arm` with `who`'s certificate, started now: the run lasts seconds, and two CLI starts,
-    TLS handshakes and a 2 s wait in a row could outlast it on a loaded machine."""
+    TLS handshakes and waits in a row could outlast it on a loaded machine."""
     return subprocess.Popen([sys.executable, "-m", "ctm.cli", "arm", RUN, "--config", str(root / f"{who}.json5"),
-                             "--timeout", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--timeout", f"{timeout:g}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def forge_torques(session: zenoh.Session, first_seq: int) -> None:
@@ -131,7 +131,9 @@ def secured_run(tmp_path: Path):
 
 def test_only_the_holders_of_the_right_certificates_can_connect_drive_listen_or_rearm(secured_run) -> None:
     root, services, mcap, scenario = secured_run
-    operator, recorder_arms = arm_as(root, "operator"), arm_as(root, "recorder")
+    # The operator's answer comes once its session knows the plant (not within 2 s, once, with both
+    # cores hogged and a second suite running); the recorder's never comes: it waits its timeout out.
+    operator, recorder_arms = arm_as(root, "operator", 20), arm_as(root, "recorder", 2)
     with session_of(root, "controller") as stolen_key, session_of(root, "recorder") as listener, \
             session_of(root, "intruder") as intruder:
         for who, session in (("controller", stolen_key), ("recorder", listener), ("intruder", intruder)):

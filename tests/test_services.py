@@ -275,7 +275,8 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -
     # busy machine's ordinary streaks of misses.
     scenario = load_scenario("paper-2link", ["duration=8", "clock.mode=realtime", *PATIENT_WATCHDOG])
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    arm = [sys.executable, "-m", "ctm.cli", "arm", "rearmed", "--connect", endpoint]
+    # Answered once its new session knows the plant: not within 5 s, once, on a heavily loaded machine.
+    arm = [sys.executable, "-m", "ctm.cli", "arm", "rearmed", "--connect", endpoint, "--timeout", "20"]
     with started_run(tmp_path, "rearmed", scenario, 500, endpoint) as (services, mcap):
         policies = {name: os.sched_getscheduler(proc.pid) for name, proc in services.procs.items()}
         nothing = subprocess.run(arm, capture_output=True, text=True, timeout=60)

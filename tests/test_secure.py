@@ -110,7 +110,7 @@ def secured_run(tmp_path: Path):
                                "--listen", endpoint], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     # The watchdog of test_services: this test's own sessions load the machine, and 20 misses in a
     # row would trip the default one (then the operator's `ctm arm` would re-arm it, not be refused).
-    scenario = load_scenario("paper-2link", ["duration=6", "clock.mode=realtime", "gateway.watchdog_misses=200",
+    scenario = load_scenario("paper-2link", ["duration=15", "clock.mode=realtime", "gateway.watchdog_misses=200",
                                              "gateway.watchdog_timeout=0.2"])
     mcap = tmp_path / f"{RUN}.mcap"
     spec = tmp_path / "scenario.json"
@@ -131,8 +131,8 @@ def secured_run(tmp_path: Path):
 
 def test_only_the_holders_of_the_right_certificates_can_connect_drive_listen_or_rearm(secured_run) -> None:
     root, services, mcap, scenario = secured_run
-    # The operator's answer comes once its session knows the plant (not within 2 s, once, with both
-    # cores hogged and a second suite running); the recorder's never comes: it waits its timeout out.
+    # The operator's answer must come while the run lasts (not within 2 s, once, with both cores
+    # hogged and a second suite running); the recorder's never comes: it waits its timeout out.
     operator, recorder_arms = arm_as(root, "operator", 20), arm_as(root, "recorder", 2)
     with session_of(root, "controller") as stolen_key, session_of(root, "recorder") as listener, \
             session_of(root, "intruder") as intruder:
@@ -149,7 +149,10 @@ def test_only_the_holders_of_the_right_certificates_can_connect_drive_listen_or_
     assert refused(without_certificate(root)) and refused(signed_by_another_ca(root))
 
     log = read_log(mcap)
-    assert log.complete and log.counts["state"] > 0.9 * scenario.steps
+    # Connected to the end. Realtime drops rather than stall: with both cores hogged, the niced
+    # recorder behind TLS and the router got 9131 and 9371 of 15000 States, idle nearly all.
+    assert log.complete and log.counts["state"] > 0.25 * scenario.steps
+    assert log.trace.seq[-1] > 0.9 * scenario.steps
     rejected = " ".join(e["detail"] for e in log.events if e["kind"] == "rejected")
     # A stolen controller key gets its Torques to the plant (and rejected there, being ahead of time):
     # the forgery is possible in principle, so its absence below is the ACL's doing.

@@ -271,11 +271,12 @@ def test_ctm_arm_asks_until_the_plant_is_known_to_its_new_session() -> None:
 
 
 def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -> None:
-    # 8 s outlast two CLI starts; a 0.2 s watchdog is tripped by the 0.5 s stop, never by this
+    # 20 s outlast two `ctm arm` calls (~3.5 s each with both cores hogged, ~2 s idle: 8 s was too
+    # short under load); a 0.2 s watchdog is tripped by the 0.5 s stop, never by this
     # busy machine's ordinary streaks of misses.
-    scenario = load_scenario("paper-2link", ["duration=8", "clock.mode=realtime", *PATIENT_WATCHDOG])
+    scenario = load_scenario("paper-2link", ["duration=20", "clock.mode=realtime", *PATIENT_WATCHDOG])
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    # Answered once its new session knows the plant: not within 5 s, once, on a heavily loaded machine.
+    # A timeout longer than the run's: an answer ends the wait at once, and there must be one.
     arm = [sys.executable, "-m", "ctm.cli", "arm", "rearmed", "--connect", endpoint, "--timeout", "20"]
     with started_run(tmp_path, "rearmed", scenario, 500, endpoint) as (services, mcap):
         policies = {name: os.sched_getscheduler(proc.pid) for name, proc in services.procs.items()}

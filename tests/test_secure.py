@@ -149,10 +149,11 @@ def test_only_the_holders_of_the_right_certificates_can_connect_drive_listen_or_
     assert refused(without_certificate(root)) and refused(signed_by_another_ca(root))
 
     log = read_log(mcap)
-    # Connected to the end. Realtime drops rather than stall: with both cores hogged, the niced
-    # recorder behind TLS and the router got 9131 and 9371 of 15000 States, idle nearly all.
+    # Connected to the end (the plant's end Event, never dropped, is in). Realtime data is dropped
+    # rather than stall the loop: with both cores hogged, the niced recorder behind TLS and the
+    # router kept 9131 and 9371 of 15000 States, idle nearly all.
     assert log.complete and log.counts["state"] > 0.25 * scenario.steps
-    assert log.trace.seq[-1] > 0.9 * scenario.steps
+    assert any(e["kind"] == "end" and e["source"] == "plant" for e in log.events)
     rejected = " ".join(e["detail"] for e in log.events if e["kind"] == "rejected")
     # A stolen controller key gets its Torques to the plant (and rejected there, being ahead of time):
     # the forgery is possible in principle, so its absence below is the ACL's doing.

@@ -13,18 +13,16 @@ from mcap.reader import make_reader
 from common.keys import run_wildcard
 from common.messages import CODECS, State
 from common.scenario import load_scenario
-from ctm.launch import free_port
 from ctm.log import LogWriter
-from ctm.transport import Stopped, open_node, zenoh_config
+from ctm.transport import Stopped
 from services.recorder.service import record
+from test_transport import pair
 
 
 def test_a_stopped_recorder_writes_what_had_already_arrived(tmp_path: Path) -> None:
-    endpoint, run, sent = f"tcp/127.0.0.1:{free_port()}", "t-drain", 50
+    run, sent = "t-drain", 50
     with ExitStack() as stack:
-        plant = stack.enter_context(open_node("plant", run, "lockstep", zenoh_config(listen=[endpoint], env={})))
-        recorder = stack.enter_context(open_node("recorder", run, "lockstep",
-                                                 zenoh_config(connect=[endpoint], env={})))
+        plant, recorder, _ = pair(stack, run, "recorder")
         recorder.subscribe(run_wildcard(run))
         recorder.announce()
         plant.wait_for(["recorder"], 5.0)

@@ -84,12 +84,12 @@ def test_non_finite_fields_are_named() -> None:
     assert non_finite_field(State(1, 0.0, [0.0], None, None)) == ""
 
 
-def pair(stack: ExitStack, run: str) -> tuple:
-    """A plant-side and a controller-side node of `run`, linked on a free loopback port."""
+def pair(stack: ExitStack, run: str, peer: str = "controller") -> tuple:
+    """A plant-side node of `run` and one of `peer` (the controller), linked on a free loopback port."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     plant = stack.enter_context(open_node("plant", run, "lockstep", zenoh_config(listen=[endpoint], env={})))
-    controller = stack.enter_context(open_node("controller", run, "lockstep", zenoh_config(connect=[endpoint], env={})))
-    return plant, controller, endpoint
+    other = stack.enter_context(open_node(peer, run, "lockstep", zenoh_config(connect=[endpoint], env={})))
+    return plant, other, endpoint
 
 
 def test_nodes_find_each_other_and_carry_messages() -> None:

@@ -40,18 +40,14 @@ def loggable(kind: str, payload: bytes) -> tuple[str, msgspec.Struct]:
     return ("event", Event(0.0, "recorder", "rejected", why)) if why else (kind, message)
 
 
-def finished(writer: LogWriter, closing: Event, finish_by: float) -> bool:
-    """Every tick the plant's closing Event announced is in, or the grace time is over."""
-    return time.monotonic() >= finish_by or all(writer.counts[kind] >= closing.seq for kind in TICK_KINDS)
-
-
 class Recording:
-    """Writes arrivals to the log (and the live view), and notes the plant's closing Event."""
+    """Writes arrivals to the log (and the live view); knows when the run is over and complete."""
 
     def __init__(self, writer: LogWriter, live: LiveView | None) -> None:
         self.writer, self.live = writer, live
         self.to_wall = time.time_ns() - time.perf_counter_ns()  # MCAP log times are wall clock, arrivals monotonic
-        self.closing: Event | None = None
+        self.closing: Event | None = None  # the plant's end or aborted Event
+        self.finish_by = float("inf")  # GRACE_S after it
 
     def write(self, item: Received) -> None:
         kind, message = loggable(item[0], item[1])
@@ -60,21 +56,31 @@ class Recording:
         if self.live is not None:
             self.live.log(kind, data, log_time)
         if kind == "event" and message.source == "plant" and message.kind in ("end", "aborted"):
-            self.closing = message
+            self.closing, self.finish_by = message, time.monotonic() + GRACE_S
+
+    def time_left(self) -> float | None:
+        """How long to wait for the next message: without a closing Event, as long as it takes."""
+        return None if self.closing is None else max(0.0, self.finish_by - time.monotonic())
+
+    def finished(self) -> bool:
+        """Every tick the closing Event announced is in, or the grace time is over."""
+        return self.closing is not None and (
+            time.monotonic() >= self.finish_by
+            or all(self.writer.counts[kind] >= self.closing.seq for kind in TICK_KINDS))
 
 
 def record(node: Node, writer: LogWriter, live: LiveView | None = None) -> Event:
     """Write messages (and show them live) until the run is over and complete; returns the
     plant's closing Event. Stopped or left, it first writes what had already arrived."""
-    recording, finish_by = Recording(writer, live), float("inf")
+    recording = Recording(writer, live)
     try:
-        while recording.closing is None or not finished(writer, recording.closing, finish_by):
-            item = node.next(None if recording.closing is None else max(0.0, finish_by - time.monotonic()))
+        while not recording.finished():
+            item = node.next(recording.time_left())
             if item is None:
                 continue
             recording.write(item)
-            if recording.closing is not None and finish_by == float("inf"):
-                finish_by, node.required = time.monotonic() + GRACE_S, frozenset()
+            if recording.closing is not None:
+                node.required = frozenset()  # the plant may leave now
     except (Stopped, PeerError):  # a signal, or the plant gone: what had arrived is still the run's
         for item in node.received():
             recording.write(item)

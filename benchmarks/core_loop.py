@@ -16,6 +16,8 @@ import pinocchio as pin
 
 from common.loop import ControllerSide, DelayLine, PlantSide
 from common.scenario import load_scenario
+from common.setup import robot_of
+from services.gateway.drives import open_drive
 
 
 def best_of(repeats: int, fn) -> float:
@@ -30,7 +32,8 @@ def best_of(repeats: int, fn) -> float:
 
 def measure(scenario_name: str, method: str, ticks: int) -> dict:
     scenario = load_scenario(scenario_name, [f"control.method={method}", f"duration={ticks / 1000 * 5}"])
-    plant, controller, line = PlantSide(scenario), ControllerSide(scenario), DelayLine(scenario.delay)
+    plant = PlantSide(scenario, open_drive(scenario, robot_of(scenario).dof))
+    controller, line = ControllerSide(scenario), DelayLine(scenario.delay)
 
     def controller_ticks() -> None:
         for _ in range(ticks):

@@ -15,7 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from common.loop import run_inproc
+from ctm.inproc import run_inproc
 from common.scenario import load_scenario
 from ctm.launch import run_distributed
 from pingpong import ping

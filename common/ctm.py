@@ -3,20 +3,26 @@
     e = q_d − q,  ê = q̇_d − v̂,  u = −K_p e − K_v ê,  ν = q̈_d − u + u_ψ,
     τ = M(q) ν + V(q, v̂) + G(q)
 
-It keeps the commands it sent in a delay line so that the observer is driven by the command that
-was actually applied over the last sample: ν_{k−1} with no transport delay, ν_{k−2} with one.
+Its observer is driven by what the drive applied over the last sample, as the plant reports it
+in each State (`Applied`), not by what the controller sent: a torque the gateway clamped is
+mapped back to the acceleration command it amounts to, and a torque held after a deadline miss is
+the earlier command it repeats. While the drive is held in its safe state the controller does not
+integrate: each State restarts the estimates from the measured position (q̂ = q, v̂ = 0, the
+robust integrator frozen), so that on re-arm it goes on from there, bumpless.
 """
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from common.methods import Estimate, Gains
 from common.robots import Robot
 from common.trajectory import Reference
+
+KEPT = 16  # commands remembered by seq: enough for any delay a State can report
 
 
 @dataclass(frozen=True)
@@ -30,6 +36,24 @@ class Output:
     u_psi: np.ndarray
 
 
+class Applied(NamedTuple):
+    """What a State says the drive did over the last tick (see messages.State)."""
+
+    tau: np.ndarray  # empty: the drive cannot say
+    seq: int  # the Torque it came from, −1: none
+    how: str  # State.applied_as
+    safe: bool  # the gateway holds the drive in its safe state now
+
+
+class Sent(NamedTuple):
+    """A command as sent, with the model terms it was computed with."""
+
+    nu: np.ndarray
+    tau: np.ndarray
+    mass: np.ndarray
+    nonlinear: np.ndarray
+
+
 def command(gains: Gains, q: np.ndarray, v_hat: np.ndarray, u_psi: np.ndarray,
             q_d: np.ndarray, dq_d: np.ndarray, ddq_d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(u, ν): the outer-loop input (10) and the acceleration command that goes into the torque."""
@@ -39,20 +63,37 @@ def command(gains: Gains, q: np.ndarray, v_hat: np.ndarray, u_psi: np.ndarray,
 
 class ComputedTorque:
     def __init__(self, robot: Robot, reference: Reference, estimate: Estimate, gains: Gains,
-                 delay: int, q0: np.ndarray, observer_q0: np.ndarray) -> None:
+                 q0: np.ndarray, observer_q0: np.ndarray) -> None:
         self.robot = robot
         self.reference = reference
         self.estimate = estimate
         self.gains = gains
         self.state = estimate.initial(np.asarray(q0, float), np.asarray(observer_q0, float))
-        # Before tick 0 the plant holds gravity compensation: ν = 0 in the nominal model.
-        self.sent = deque([np.zeros(robot.dof) for _ in range(delay + 1)], maxlen=delay + 1)
+        self.sent: dict[int, Sent] = {}
+        self.zero = np.zeros(robot.dof)
 
-    def step(self, t: float, q: np.ndarray, dq: np.ndarray | None) -> Output:
+    def applied_command(self, applied: Applied, q: np.ndarray) -> np.ndarray:
+        """The acceleration command ν that the applied torque amounts to in the nominal model."""
+        if applied.how == "initial" or applied.tau.size == 0:
+            return self.zero  # gravity compensation held before the first Torque, or a brake: ν = 0
+        sent = self.sent.get(applied.seq)
+        if sent is not None and np.array_equal(sent.tau, applied.tau):
+            return sent.nu
+        if sent is None:  # the safe state's torque: in the terms of the current position, at rest
+            return np.linalg.solve(self.robot.mass(q), applied.tau - self.robot.nonlinear(q, self.zero))
+        return np.linalg.solve(sent.mass, applied.tau - sent.nonlinear)
+
+    def step(self, seq: int, t: float, q: np.ndarray, dq: np.ndarray | None, applied: Applied) -> Output:
         q = np.asarray(q, dtype=float)
-        self.state, q_hat, v_hat, u_psi = self.estimate.update(self.state, q, dq, self.sent[0])
+        if applied.safe:
+            self.state, q_hat, v_hat, u_psi = self.estimate.restart(self.state, q, dq)
+        else:
+            nu_prev = self.applied_command(applied, q)
+            self.state, q_hat, v_hat, u_psi = self.estimate.update(self.state, q, dq, nu_prev)
         q_d, dq_d, ddq_d = self.reference.sample(t)
         u, nu = command(self.gains, q, v_hat, u_psi, q_d, dq_d, ddq_d)
-        self.sent.append(nu)
-        tau = self.robot.mass(q) @ nu + self.robot.nonlinear(q, v_hat)
+        mass, nonlinear = self.robot.mass(q), self.robot.nonlinear(q, v_hat)
+        tau = mass @ nu + nonlinear
+        self.sent[seq] = Sent(nu, tau, mass, nonlinear)
+        self.sent.pop(seq - KEPT, None)
         return Output(tau, q_d, dq_d, q_hat, v_hat, u, u_psi)

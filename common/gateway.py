@@ -1,9 +1,10 @@
 """The gateway contract, as a pure state machine: what a plant does with the torques it is sent.
 
-A simulator and a drive gateway share it: check every Torque (length, finite values, sequence),
-clamp to per-joint torque limits and a torque-rate limit, hold the last torque on a deadline
-miss, and trip a watchdog into a safe state after too many consecutive misses or too long without
-a valid torque. It stays safe until re-armed. It never raises on bad input; it counts it.
+Every drive runs behind it: check every Torque (length, finite values, sequence), clamp to
+per-joint torque limits and a torque-rate limit, hold the last torque on a deadline miss, and trip
+a watchdog into the safe state after too many consecutive misses or too long without a valid
+torque. It stays safe until re-armed; what the safe state is (a hold, a brake) is the drive's
+business. It never raises on bad input; it counts it.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.messages import Torque
+from common.messages import AppliedAs, Torque
 
 
 @dataclass(frozen=True)
@@ -34,28 +35,31 @@ class Limits:
 
 @dataclass
 class Decision:
-    """What to apply over the coming tick, and what to report about it."""
+    """What the drive does over the coming tick, and what to report about it.
 
-    tau: np.ndarray
-    safe: bool
+    `tau` is the torque to write, or None while the gateway is safe (the drive holds); `seq` the
+    Torque it comes from (−1: none) and `applied_as` how it came about (see State.applied_as)."""
+
+    tau: np.ndarray | None
+    seq: int
+    applied_as: AppliedAs
     events: list[tuple[str, str]] = field(default_factory=list)  # (kind, detail)
+
+    @property
+    def safe(self) -> bool:
+        return self.tau is None
 
 
 class Gateway:
     def __init__(self, limits: Limits, period: float, initial_tau: np.ndarray) -> None:
         self.limits = limits
         self.period = period
-        self.held = np.array(initial_tau, dtype=float)
+        self.held = np.array(initial_tau, dtype=float)  # what the drive applies now, the rate limit's start
+        self.held_seq = -1
         self.counts: Counter[str] = Counter()
         self.consecutive_misses = 0
         self.since_valid = 0.0
         self.safe = False
-
-    def _clamp(self, tau: np.ndarray) -> np.ndarray:
-        clamped = self.limits.clamp(tau, self.held, self.period)
-        if not np.array_equal(clamped, tau):
-            self.counts["clamped"] += 1
-        return clamped
 
     def check(self, torque: Torque, expected_seq: int) -> str | None:
         """Why `torque` must be rejected, or None if it is acceptable."""
@@ -71,33 +75,48 @@ class Gateway:
         self.counts["rejected"] += 1
         return ("rejected", reason)
 
-    def decide(self, torque: Torque | None, expected_seq: int, safe_tau: np.ndarray) -> Decision:
-        """The torque for the coming tick, given the command that is due (None: nothing arrived).
+    def initial(self) -> Decision:
+        """Before the first Torque is due: hold the initial torque."""
+        return Decision(self.held.copy(), -1, "initial")
 
-        `safe_tau` is what the safe state applies now (a simulator: gravity compensation plus
-        damping; hardware: the drive's hold or brake)."""
+    def decide(self, torque: Torque | None, expected_seq: int) -> Decision:
+        """What the drive does over the coming tick, given the command that is due (None: nothing arrived)."""
         events: list[tuple[str, str]] = []
         reason = None if torque is None else self.check(torque, expected_seq)
         if torque is not None and reason is not None:
             events.append(self.reject(reason))
-        valid = torque is not None and reason is None
-        if valid:
-            self.consecutive_misses = 0
-            self.since_valid = 0.0
-            if not self.safe:
-                self.held = self._clamp(np.asarray(torque.tau, dtype=float))
+        if torque is not None and reason is None:
+            self.consecutive_misses, self.since_valid = 0, 0.0
+            applied_as = "safe" if self.safe else self._take(torque)
         else:
             self.consecutive_misses += 1
             self.since_valid += self.period
             self.counts["missed"] += 1
+            applied_as = "safe" if self.safe else "held"
         if not self.safe and self._watchdog_trips():
-            self.safe = True
+            self.safe, applied_as = True, "safe"
             self.counts["watchdog"] += 1
             events.append(("watchdog", f"{self.consecutive_misses} consecutive misses, "
                                        f"{self.since_valid * 1e3:.0f} ms without a valid torque: safe state"))
         if self.safe:
-            self.held = np.clip(safe_tau, -self.limits.torque, self.limits.torque)
-        return Decision(self.held.copy(), self.safe, events)
+            return Decision(None, -1, "safe", events)
+        return Decision(self.held.copy(), self.held_seq, applied_as, events)
+
+    def _take(self, torque: Torque) -> AppliedAs:
+        tau = np.asarray(torque.tau, dtype=float)
+        self.held = self.limits.clamp(tau, self.held, self.period)
+        self.held_seq = torque.seq
+        if np.array_equal(self.held, tau):
+            return "command"
+        self.counts["clamped"] += 1
+        return "clamped"
+
+    def holding(self, tau: np.ndarray | None) -> None:
+        """What the drive's safe state applies (None: it cannot say): after a re-arm the rate limit
+        starts from there."""
+        if tau is not None:
+            self.held = np.clip(tau, -self.limits.torque, self.limits.torque)
+        self.held_seq = -1
 
     def _watchdog_trips(self) -> bool:
         return (
@@ -107,5 +126,6 @@ class Gateway:
 
     def rearm(self) -> None:
         self.safe = False
+        self.counts["rearmed"] += 1
         self.consecutive_misses = 0
         self.since_valid = 0.0

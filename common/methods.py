@@ -64,6 +64,13 @@ class Estimate(Protocol):
         self, state: np.ndarray, q: np.ndarray, dq: np.ndarray | None, nu_prev: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]: ...
 
+    def restart(
+        self, state: np.ndarray, q: np.ndarray, dq: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Like `update`, but without integrating: the estimate set to the measured position at rest
+        (q̂ = q, v̂ = 0), the robust integrator kept as it was. Used while the drive is held."""
+        ...
+
 
 def _apply(matrices: np.ndarray, state: np.ndarray) -> np.ndarray:
     """Per-joint matrix–vector products: (j, n, m) × (j, m) → (j, n)."""
@@ -84,6 +91,9 @@ class MeasuredVelocity:
         zero = np.zeros_like(q)
         return state, q.copy(), np.asarray(dq, float).copy(), zero
 
+    def restart(self, state, q, dq):
+        return self.update(state, q, dq, None)
+
 
 class FilteredDifference:
     """FD: v̂_k = v̂_{k−1} + α ((q_k − q_{k−1})/T − v̂_{k−1}), α = T / (T + 1/(2π f_c)) as in libfranka."""
@@ -101,6 +111,10 @@ class FilteredDifference:
         raw = (q - state[:, 0]) / self.period
         v = state[:, 1] + self.alpha * (raw - state[:, 1])
         return np.stack([q, v], axis=1), q.copy(), v, np.zeros_like(q)
+
+    def restart(self, state, q, dq):
+        zero = np.zeros_like(q)
+        return np.stack([q, zero], axis=1), q.copy(), zero, zero.copy()
 
 
 class Observer:
@@ -128,7 +142,15 @@ class Observer:
 
     def update(self, state, q, dq, nu_prev):
         state, _ = self.correct(state, q, nu_prev)
-        u_psi = -state[:, 2] if self.size == 3 else np.zeros_like(q)
+        return self.read(state)
+
+    def restart(self, state, q, dq):
+        state = state.copy()
+        state[:, 0], state[:, 1] = q, 0.0
+        return self.read(state)
+
+    def read(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        u_psi = -state[:, 2] if self.size == 3 else np.zeros(state.shape[0])
         return state, state[:, 0].copy(), state[:, 1].copy(), u_psi
 
 
@@ -185,6 +207,13 @@ class ConventionalDualLoop:
         u_psi = np.einsum("jn,jn->j", self.fc, xi) + self.fd * residual
         xi = _apply(self.fa, xi) + self.fb * residual[:, None]
         return np.concatenate([observed, xi], axis=1), observed[:, 0].copy(), observed[:, 1].copy(), u_psi
+
+    def restart(self, state, q, dq):
+        """The observer at the measured position, at rest, and Ψ's filter emptied: u_ψ = 0."""
+        state = np.zeros_like(state)
+        state[:, 0] = q
+        zero = np.zeros_like(q)
+        return state, q.copy(), zero, zero.copy()
 
 
 def make_estimate(method: str, gains: Gains, period: float, discretisation: str = "exact") -> Estimate:

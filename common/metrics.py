@@ -23,7 +23,7 @@ def rms(x: np.ndarray) -> list[float]:
     return np.sqrt(np.mean(x**2, axis=0)).tolist()
 
 
-GATEWAY_COUNTS = ("missed", "rejected", "clamped", "watchdog", "late", "overrun")
+GATEWAY_COUNTS = ("missed", "rejected", "clamped", "watchdog", "rearmed", "late", "overrun")
 
 
 def gateway_counts(trace: Trace) -> dict[str, int]:
@@ -48,6 +48,10 @@ def evaluate(trace: Trace, steady_window: float | None = None) -> dict:
         "rms_velocity_estimation_error": None if trace.dq is None else rms(trace.dq - trace.dq_hat),
         "rms_torque": rms(trace.tau),
     }
+    if trace.dq is None:
+        result["absent"] = {"rms_velocity_estimation_error": (
+            f"no ground truth: drive {trace.scenario.plant.drive} is not a simulator, so the log has no true "
+            "velocity to compare the estimate with (tracking errors use the measured q)")}
     result["gateway"] = gateway_counts(trace)
     result["deadline_misses"] = result["gateway"]["missed"]
     measured = trace.rtt_us[np.isfinite(trace.rtt_us)]

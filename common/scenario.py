@@ -100,12 +100,18 @@ class Gateway(Spec):
     torque_rate_limit: float = 1000.0  # [N·m/s]; 0 disables (libfranka uses 1000)
     watchdog_misses: int = 20  # consecutive deadline misses before the safe state
     watchdog_timeout: float = 0.1  # no valid torque for this long [s] before the safe state
-    safe_damping: PerJoint = 1.0  # joint damping of the safe state [N·m·s/rad]
 
 
 class Plant(Spec):
-    engine: Literal["pinocchio", "mujoco"] = "pinocchio"  # mujoco: an independent engine, its own friction
-    substeps: int = 4  # RK4 steps per tick
+    """What sits behind the gateway: a drive (`ctm drives` lists them) and its own settings."""
+
+    drive: str = "pinocchio"  # a registered name (pinocchio, mujoco, cia402, …) or module:Class
+    substeps: int = 4  # the simulators' RK4 steps per tick
+    # The simulators' safe state, a position hold as a drive's quick stop holds: gravity compensation
+    # + safe_stiffness × (where the hold began − q) − safe_damping × q̇.
+    safe_stiffness: PerJoint = 100.0  # [N·m/rad]
+    safe_damping: PerJoint = 2.0  # [N·m·s/rad]
+    options: dict[str, object] = {}  # the drive's own settings (a CAN channel, node ids, …), checked by it
 
 
 class Scenario(Spec):

@@ -7,19 +7,23 @@ file.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from common.ctm import ComputedTorque
 from common.disturbance import disturbance_table
 from common.gateway import Gateway, Limits
 from common.methods import Gains, make_estimate
-from common.mujoco_model import MujocoPlant, load_mujoco
 from common.plant import Friction, RigidBodyPlant
 from common.robots import Robot, load_robot
 from common.scenario import Scenario, ScenarioError, per_joint
 from common.sensors import Encoder, Tachometer
 from common.stability import StabilityReport, check
 from common.trajectory import Reference
+
+if TYPE_CHECKING:
+    from common.mujoco_model import MujocoPlant
 
 
 def robot_of(scenario: Scenario) -> Robot:
@@ -87,7 +91,7 @@ def controller_of(scenario: Scenario, robot: Robot | None = None) -> ComputedTor
     estimate = make_estimate(scenario.control.method, gains, scenario.period, scenario.control.discretisation)
     q0 = initial_q(scenario, robot)
     observer_q0 = q0 if scenario.initial.observer == "measured" else np.zeros(robot.dof)
-    return ComputedTorque(robot, reference_of(scenario, robot), estimate, gains, scenario.delay, q0, observer_q0)
+    return ComputedTorque(robot, reference_of(scenario, robot), estimate, gains, q0, observer_q0)
 
 
 def _mismatch_of(scenario: Scenario, dof: int) -> dict:
@@ -100,14 +104,16 @@ def _mismatch_of(scenario: Scenario, dof: int) -> dict:
     return {"inertia_scale": scale, "payload_mass": m.payload_mass, "payload_com": np.array(m.payload_com)}
 
 
-def plant_of(scenario: Scenario, nominal: Robot) -> RigidBodyPlant | MujocoPlant:
+def physics_of(scenario: Scenario, nominal: Robot, engine: str) -> RigidBodyPlant | MujocoPlant:
     """The true robot: the nominal model with the scenario's mismatch, on Pinocchio or on MuJoCo."""
     m, dof = scenario.mismatch, nominal.dof
     viscous = per_joint(m.viscous, dof, "mismatch.viscous")
     coulomb = per_joint(m.coulomb, dof, "mismatch.coulomb")
     q0, dq0 = initial_q(scenario, nominal), per_joint(scenario.initial.dq, dof, "initial.dq")
     mismatch = _mismatch_of(scenario, dof)
-    if scenario.plant.engine == "mujoco":
+    if engine == "mujoco":
+        from common.mujoco_model import MujocoPlant, load_mujoco  # only a MuJoCo plant pays for importing it
+
         model = load_mujoco(scenario.robot, **mismatch)
         return MujocoPlant(model, q0, dq0, scenario.period, scenario.plant.substeps, viscous, coulomb)
     return RigidBodyPlant(nominal.perturbed(**mismatch), Friction(viscous, coulomb, m.coulomb_smoothing), q0, dq0,
@@ -130,18 +136,19 @@ def sensors_of(scenario: Scenario, dof: int) -> tuple[Encoder, Tachometer | None
     return Encoder(s.encoder_resolution), tachometer
 
 
-def gateway_of(scenario: Scenario, nominal: Robot, q0: np.ndarray) -> Gateway:
+def gateway_of(scenario: Scenario, nominal: Robot, q0: np.ndarray, drive_limit: np.ndarray) -> Gateway:
+    """The gateway of a drive whose own torque limits are `drive_limit`: it holds gravity
+    compensation at `q0` (the first measured position) until the first Torque is due."""
     g = scenario.gateway
-    limit = nominal.torque_limit if g.torque_limit is None else per_joint(g.torque_limit, nominal.dof, "gateway.torque_limit")
+    limit = np.asarray(drive_limit, dtype=float)
+    if g.torque_limit is not None:
+        limit = np.minimum(limit, per_joint(g.torque_limit, nominal.dof, "gateway.torque_limit"))
     limits = Limits(limit, g.torque_rate_limit, g.watchdog_misses, g.watchdog_timeout)
     return Gateway(limits, scenario.period, nominal.gravity(q0))
 
 
 def validate(scenario: Scenario) -> None:
-    """Build both sides of the run once, so that every ScenarioError surfaces before anything starts."""
+    """Build the controller's side of the run once, so that every ScenarioError surfaces before
+    anything starts (the drive's side is checked by `services.gateway.drives.check`)."""
     robot = robot_of(scenario)
     controller_of(scenario, robot)
-    plant_of(scenario, robot)
-    disturbance_of(scenario, robot.dof)
-    sensors_of(scenario, robot.dof)
-    gateway_of(scenario, robot, initial_q(scenario, robot))

@@ -32,6 +32,7 @@ class Trace:
     tau_applied: np.ndarray | None
     tau_d: np.ndarray | None
     rtt_us: np.ndarray  # NaN where not measured
+    safe: np.ndarray  # the State said the drive was held in its safe state
     misses: int = 0
     events: list[dict] = field(default_factory=list)
 
@@ -91,6 +92,7 @@ class TraceBuilder:
             tau_applied=stack(self.truths, "tau_applied") if truth else None,
             tau_d=stack(self.truths, "tau_d") if truth else None,
             rtt_us=rtt,
+            safe=np.array([self.states[s].safe for s in seqs]),
             misses=last.misses,
             events=self.events,
         )

@@ -187,7 +187,7 @@ def mcap_path(out_dir: Path, run_id: str) -> Path:
 
 def record_inproc(scenario: Scenario, path: Path, run_id: str) -> Path:
     """Plant and controller in this process (`run_inproc`), every message into an MCAP."""
-    from common.loop import run_inproc  # the numerical core, loaded by the runs, not by `ctm` itself
+    from ctm.inproc import run_inproc  # the numerical core, loaded by the runs, not by `ctm` itself
     from common.setup import validate
 
     validate(scenario)  # before the writer: a rejected scenario leaves no file

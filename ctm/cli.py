@@ -16,7 +16,7 @@ from ctm.serve import serve
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
 console = Console()
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)  # one line per message, never wrapped
 app.add_typer(serve, name="serve")
 
 
@@ -34,9 +34,11 @@ def fail(message: str, code: int = 2) -> None:
 
 
 def scenario_from_cli(name: str, method: MethodName | None, overrides: list[str] | None, mode: str | None = None,
-                      allow_unstable: bool = False):
-    """The scenario with --method, --mode, --allow-unstable and --set applied, or a clean exit naming the problem."""
+                      allow_unstable: bool = False, drive: str | None = None):
+    """The scenario with --method, --mode, --drive, --allow-unstable and --set applied, or a clean exit naming the problem."""
     sets = list(overrides or [])
+    if drive is not None:
+        sets.append(f"plant.drive={drive}")
     if allow_unstable:
         sets.append("control.allow_unstable=true")
     if method is not None:
@@ -114,6 +116,8 @@ def run(
     mode: Annotated[Optional[str], typer.Option(help="lockstep or realtime (override clock.mode)")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="FIELD=VALUE override, repeatable")] = None,
     inproc: Annotated[bool, typer.Option("--inproc", help="plant and controller in this process, no Zenoh")] = False,
+    drive: Annotated[Optional[str], typer.Option(
+        help="the drive behind the gateway: a name from `ctm drives`, or module:Class (sets plant.drive)")] = None,
     allow_unstable: Annotated[bool, typer.Option("--allow-unstable",
                                                  help="run even if the gains fail the sampled stability check")] = False,
     out: Annotated[Path, typer.Option(help="directory for the MCAP log")] = Path("runs"),
@@ -124,14 +128,14 @@ def run(
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
 ) -> None:
     """Run a scenario and print its per-joint metrics."""
-    from common.loop import run_inproc
+    from ctm.inproc import run_inproc
     from common.metrics import evaluate
 
     from ctm.launch import LaunchError, run_distributed
 
     if inproc and live is not None:
         fail("--live shows a distributed run; drop --inproc")
-    chosen = scenario_from_cli(scenario, method, set_, mode, allow_unstable)
+    chosen = scenario_from_cli(scenario, method, set_, mode, allow_unstable, drive)
     try:
         result = (evaluate(run_inproc(chosen)) if inproc
                   else run_distributed(chosen, out, progress=not as_json, live=live, rt_priority=rt_priority))
@@ -147,6 +151,8 @@ def show(result: dict, as_json: bool) -> None:
         print(json.dumps(result))
         return
     console.print(metrics_table(result))
+    for key, why in result.get("absent", {}).items():
+        console.print(f"{key.replace('_', ' ')}: absent, {why}", highlight=False)
     if result.get("mode") == "realtime" or result.get("deadline_misses"):
         console.print(timing_line(result))
     if result.get("mcap"):
@@ -183,6 +189,24 @@ def arm(
             raise typer.Exit(0)
     reasons = [reply.err.payload.to_bytes().decode() for reply in replies]
     fail(f"{run_id}: " + ("; ".join(reasons) or f"no plant of this run answered within {timeout:g} s"), code=1)
+
+
+@app.command()
+def drives(as_json: Annotated[bool, typer.Option("--json", help="print a JSON list")] = False) -> None:
+    """List the drives a plant can run (the `ctm.drives` entry points) and what each can do."""
+    from rich.table import Table
+
+    from services.gateway.drives import listing
+
+    rows = listing()
+    if as_json:
+        print(json.dumps(rows))
+        return
+    table = Table("name", "lockstep", "velocity", "truth", "own clock", "latency", "what")
+    for row in rows:
+        marks = [("yes" if row[key] else "no") if key in row else "?" for key in ("lockstep", "velocity", "truth", "clock")]
+        table.add_row(row["name"], *marks, str(row.get("latency", "?")), row.get("description") or row.get("error", ""))
+    console.print(table)
 
 
 @app.command()

@@ -29,6 +29,7 @@ from common.metrics import evaluate
 from common.scenario import Scenario, to_json
 from common.setup import validate
 from ctm.log import read_log
+from services.gateway.drives import check as check_drive
 
 PEER_TIMEOUT_S = 30.0  # generous: three services import the stack at once on a small machine
 POLL_S = 0.1
@@ -151,6 +152,7 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
     with `live`, the recorder serves the run to Foxglove on that WebSocket port as it goes;
     `rt_priority` sets the realtime plant's and controller's SCHED_FIFO priority (0: none)."""
     validate(scenario)  # a bad scenario is one clear error here, not three services failing
+    check_drive(scenario)
     run_id = check_run_id(run_id or new_run_id(scenario))
     endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
     mcap = Path(out_dir) / f"{run_id}.mcap"

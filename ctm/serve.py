@@ -2,7 +2,8 @@
 
 `ctm run` starts all three on loopback. To spread them over machines, start each by hand with
 the same scenario and `--run`, and endpoints (or a `--config`, see `deploy/`) that reach each other.
-Exit codes: 0 done, 1 peers missing, incompatible or gone, 2 bad arguments, 143 stopped by a signal.
+Exit codes: 0 done, 1 peers missing, incompatible or gone, or the drive failed, 2 bad arguments, 143 stopped
+by a signal.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ ListenOpt = Annotated[Optional[list[str]], typer.Option("--listen", help="Zenoh 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="Zenoh JSON5 config (default: $ZENOH_CONFIG, "
                                                                       "else a loopback peer)")]
 TimeoutOpt = Annotated[float, typer.Option("--peer-timeout", help="seconds to wait for the run's other services")]
+DriveOpt = Annotated[Optional[str], typer.Option(
+    "--drive", help="the drive behind the gateway: a name from `ctm drives`, or module:Class (sets plant.drive)")]
 PriorityOpt = Annotated[int, typer.Option("--rt-priority", min=0, max=99,
                                           help="SCHED_FIFO priority in realtime runs (0: normal scheduling)")]
 
@@ -55,6 +58,7 @@ def _serve(service: str, body: Callable[[Scenario, zenoh.Config], None], source:
     """Run `body` with the scenario and Zenoh config; every failure becomes a message and an exit code."""
     import zenoh  # here, not at the top: the rest of `ctm` should not pay for importing it
 
+    from common.drive import DriveFault
     from ctm.transport import PeerError, Stopped, zenoh_config
 
     code, message = 0, ""
@@ -69,7 +73,7 @@ def _serve(service: str, body: Callable[[Scenario, zenoh.Config], None], source:
             body(scenario, zenoh_config(connect or (), listen or (), config))
     except (ScenarioError, KeyExprError, zenoh.ZError) as err:
         code, message = 2, str(err)
-    except PeerError as err:
+    except (PeerError, DriveFault) as err:
         code, message = 1, str(err)
     except Stopped:
         code, message = 143, "stopped by a signal"
@@ -82,12 +86,15 @@ def _serve(service: str, body: Callable[[Scenario, zenoh.Config], None], source:
 @serve.command()
 def plant(scenario: ScenarioArg, run: RunOpt, set_: SetOpt = None, connect: ConnectOpt = None,
           listen: ListenOpt = None, config: ConfigOpt = None, peer_timeout: TimeoutOpt = 10.0,
+          drive: DriveOpt = None,
           progress: Annotated[bool, typer.Option(help="print `progress <tick> <ticks>` lines on stdout")] = False,
           rt_priority: PriorityOpt = RT_PRIORITY) -> None:
-    """The simulated plant behind the gateway contract: publishes State and Truth, applies Torque."""
-    from services.plant_sim.service import main
+    """The gateway runtime with the scenario's drive behind it: publishes State (and Truth, from a
+    simulator), applies Torque."""
+    from services.gateway.service import main
 
-    _serve("plant", lambda s, c: main(s, c, run, peer_timeout, progress), scenario, set_, run, connect, listen, config,
+    sets = [*(set_ or []), *([f"plant.drive={drive}"] if drive else [])]
+    _serve("plant", lambda s, c: main(s, c, run, peer_timeout, progress), scenario, sets, run, connect, listen, config,
            rt_priority)
 
 

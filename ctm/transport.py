@@ -135,8 +135,9 @@ class Node:
         """Declare this service alive, once its subscribers exist."""
         self._declared.append(self.session.liveliness().declare_token(token_key(self.service, self.run)))
 
-    def event(self, t: float, kind: str, detail: str = "", seq: int = -1, counts: dict[str, int] | None = None) -> None:
-        message = Event(t, self.service, kind, detail, seq, dict(counts or {}))
+    def event(self, t: float, kind: str, detail: str = "", seq: int = -1, **fields: object) -> None:
+        """Publish an Event of this service (`fields`: its other fields, such as `counts`)."""
+        message = Event(t=t, source=self.service, kind=kind, detail=detail, seq=seq, **fields)
         self._events.put(CODECS["event"].encode(message))
 
     def _on_liveliness(self, key: str, present: bool) -> None:
@@ -220,7 +221,7 @@ def non_finite_field(message: msgspec.Struct) -> str:
     for name in message.__struct_fields__:
         value = getattr(message, name)
         values = (value,) if isinstance(value, float) else value if isinstance(value, list) else ()
-        if not all(map(math.isfinite, values)):
+        if not all(math.isfinite(v) for v in values if isinstance(v, float)):
             return name
     return ""
 

@@ -20,7 +20,7 @@ from typing import Iterator
 import numpy as np
 import pytest
 
-from common.loop import run_inproc
+from ctm.inproc import run_inproc
 from common.scenario import load_scenario, to_json
 from ctm.log import read_log
 

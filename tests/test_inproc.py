@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from common.loop import run_inproc
+from ctm.inproc import run_inproc
 from common.metrics import evaluate
 from common.scenario import load_scenario
 from ctm.cli import app

@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from common.loop import run_inproc
+from ctm.inproc import run_inproc
 from common.metrics import evaluate
 from common.mujoco_model import MujocoPlant, load_mujoco
 from common.plant import Friction, RigidBodyPlant
@@ -52,7 +52,7 @@ def test_mujoco_plant_follows_the_pinocchio_plant_without_friction():
 
 
 def test_a_paper_run_on_the_mujoco_plant_keeps_pm_ahead():
-    base = ["plant.engine=mujoco", "duration=3"]
+    base = ["plant.drive=mujoco", "duration=3"]
     pm = evaluate(run_inproc(load_scenario("paper-panda6", [*base, "control.method=PM"])))
     ob = evaluate(run_inproc(load_scenario("paper-panda6", [*base, "control.method=OB"])))
     assert all(p < o for p, o in zip(pm["rms_tracking_error"], ob["rms_tracking_error"]))

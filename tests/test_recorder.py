@@ -11,12 +11,12 @@ import pytest
 from mcap.reader import make_reader
 
 from common.keys import run_wildcard
-from common.messages import CODECS, State
+from common.messages import CODECS
 from common.scenario import load_scenario
 from ctm.log import LogWriter
 from ctm.transport import Stopped
 from services.recorder.service import record
-from test_transport import pair
+from test_transport import pair, state
 
 
 def test_a_stopped_recorder_writes_what_had_already_arrived(tmp_path: Path) -> None:
@@ -28,7 +28,7 @@ def test_a_stopped_recorder_writes_what_had_already_arrived(tmp_path: Path) -> N
         plant.wait_for(["recorder"], 5.0)
         states = plant.publisher("state")
         for seq in range(sent):
-            states.put(CODECS["state"].encode(State(seq, seq * 1e-3, [0.0, 0.0])))
+            states.put(CODECS["state"].encode(state(seq, [0.0, 0.0])))
         deadline = time.monotonic() + 5.0
         while recorder.inbox.qsize() < sent and time.monotonic() < deadline:
             time.sleep(0.01)

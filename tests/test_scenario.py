@@ -6,7 +6,8 @@ import sys
 import pytest
 
 from common.scenario import ScenarioError, builtin_names, load_scenario, per_joint
-from common.setup import controller_of, plant_of, robot_of
+from common.setup import controller_of, robot_of
+from services.gateway.drives import open_drive
 
 
 def test_builtins_load_and_build():
@@ -15,7 +16,7 @@ def test_builtins_load_and_build():
         scenario = load_scenario(name)
         robot = robot_of(scenario)
         controller_of(scenario, robot)
-        plant_of(scenario, robot)
+        open_drive(scenario, robot.dof)
 
 
 def test_overrides_reach_nested_fields_with_toml_values():

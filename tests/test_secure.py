@@ -84,7 +84,7 @@ def arm_as(root: Path, who: str, timeout: float) -> subprocess.Popen:
 
 def forge_torques(session: zenoh.Session, first_seq: int) -> None:
     for seq in range(first_seq, first_seq + 3):
-        session.put(f"ctm/{RUN}/torque", CODECS["torque"].encode(Torque(seq, [0.0, 0.0])))
+        session.put(f"ctm/{RUN}/torque", CODECS["torque"].encode(Torque(seq=seq, t=seq * 1e-3, tau=[0.0, 0.0])))
 
 
 def states_heard(session: zenoh.Session, seconds: float) -> int:
@@ -138,7 +138,7 @@ def test_only_the_holders_of_the_right_certificates_can_connect_drive_listen_or_
             session_of(root, "intruder") as intruder:
         for who, session in (("controller", stolen_key), ("recorder", listener), ("intruder", intruder)):
             forge_torques(session, FORGED[who])
-        note = Event(0.0, "recorder", "note", "the recorder's certificate may put events")
+        note = Event(t=0.0, source="recorder", kind="note", detail="the recorder's certificate may put events")
         listener.put(f"ctm/{RUN}/event", CODECS["event"].encode(note))
         heard = {"recorder": states_heard(listener, 0.3), "intruder": states_heard(intruder, 0.3)}
     operator_err, recorder_err = (arm.communicate(timeout=60)[1] for arm in (operator, recorder_arms))

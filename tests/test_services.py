@@ -24,8 +24,8 @@ import pytest
 import zenoh
 
 from common.keys import rearm_key
-from common.loop import run_inproc
-from common.messages import CODECS, State, Torque
+from ctm.inproc import run_inproc
+from common.messages import CODECS, Torque
 from common.metrics import evaluate
 from common.robots import load_robot
 from common.scenario import ScenarioError, load_scenario, to_json
@@ -33,6 +33,7 @@ from common.setup import gateway_of
 from ctm.launch import LaunchError, Services, commands, free_port, run_distributed
 from ctm.log import read_log
 from ctm.transport import open_node, zenoh_config
+from test_transport import state
 
 TICK_KINDS = ("state", "torque", "telemetry", "truth")
 PATIENT_WATCHDOG = ("gateway.watchdog_misses=200", "gateway.watchdog_timeout=0.2")
@@ -92,10 +93,10 @@ def test_malformed_messages_are_counted_and_reported_not_fatal(tmp_path: Path) -
             node.wait_for(["plant", "controller", "recorder"], 60.0)  # the recorder logs the rejections
             torques, states = node.publisher("torque"), node.publisher("state")
             torques.put(b"\xc1 not a torque")
-            torques.put(CODECS["torque"].encode(Torque(10**6, [float("nan")])))
+            torques.put(CODECS["torque"].encode(Torque(seq=10**6, t=0.0, tau=[float("nan")])))
             states.put(b"\xc1 not a state")
-            states.put(CODECS["state"].encode(State(10**6, 0.0, [float("nan")])))  # one joint of two
-            states.put(CODECS["state"].encode(State(10**6 + 1, 0.0, [float("nan"), 0.0])))
+            states.put(CODECS["state"].encode(state(10**6, [float("nan")])))  # one joint of two
+            states.put(CODECS["state"].encode(state(10**6 + 1, [float("nan"), 0.0])))
             result = future.result(timeout=120)
     log = read_log(Path(result["mcap"]))
     assert log.trace.ticks == scenario.steps
@@ -159,8 +160,8 @@ def stop_controller_for(services: Services, seconds: float) -> None:
 
 
 def assert_all_end_cleanly(services: Services) -> None:
-    for name in ("plant", "controller", "recorder"):
-        assert services.procs[name].wait(timeout=60) == 0, services.tail(name)
+    codes = {name: services.procs[name].wait(timeout=60) for name in ("plant", "controller", "recorder")}
+    assert set(codes.values()) == {0}, "\n".join(f"{name} {code}:\n{services.tail(name)}" for name, code in codes.items())
 
 
 LONG = ("duration=60",)  # a lockstep run that lasts until the test has done its harm
@@ -247,10 +248,13 @@ def test_a_hung_controller_trips_the_watchdog_into_the_safe_state_in_realtime(tm
     assert len(trips) == 1 and "without a valid torque" in trips[0]["detail"]
     end = next(e for e in log.events if e["kind"] == "end")
     assert end["counts"]["watchdog"] == 1 and end["counts"]["missed"] >= scenario.gateway.watchdog_misses
-    # After the trip the applied torque is the safe one, whatever the controller asked for.
+    # After the trip the applied torque is the safe one, whatever the controller asked for: the
+    # simulator holds the position where the hold began.
     robot, trace = load_robot("two-link"), log.trace
     after = np.flatnonzero(trace.seq >= trips[0]["seq"])
-    safe = [robot.gravity(trace.q[i]) - scenario.gateway.safe_damping * trace.dq[i] for i in after]
+    plant = scenario.plant
+    safe = [robot.gravity(trace.q[i]) + plant.safe_stiffness * (trace.q[after[0]] - trace.q[i])
+            - plant.safe_damping * trace.dq[i] for i in after]
     np.testing.assert_allclose(trace.tau_applied[after], safe, atol=1e-12)
     assert not np.allclose(trace.tau_applied[after], trace.tau[after])
 
@@ -270,7 +274,8 @@ def test_ctm_arm_asks_until_the_plant_is_known_to_its_new_session() -> None:
     assert arm.returncode == 0 and "late: re-armed" in out, err
 
 
-def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -> None:
+def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state_and_the_controller_resumes_bumpless(
+        tmp_path: Path) -> None:
     # 20 s outlast two `ctm arm` calls (~3.5 s each with both cores hogged, ~2 s idle: 8 s was too
     # short under load); a 0.2 s watchdog is tripped by the 0.5 s stop, never by this
     # busy machine's ordinary streaks of misses.
@@ -278,10 +283,11 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     # A timeout longer than the run's: an answer ends the wait at once, and there must be one.
     arm = [sys.executable, "-m", "ctm.cli", "arm", "rearmed", "--connect", endpoint, "--timeout", "20"]
-    with started_run(tmp_path, "rearmed", scenario, 500, endpoint) as (services, mcap):
+    with started_run(tmp_path, "rearmed", scenario, 2500, endpoint) as (services, mcap):
         policies = {name: os.sched_getscheduler(proc.pid) for name, proc in services.procs.items()}
         nothing = subprocess.run(arm, capture_output=True, text=True, timeout=60)
         assert nothing.returncode == 1 and "not in the safe state" in nothing.stderr
+        stopped_at = services.tick  # the reference has settled (its quintic lasts 2 s)
         stop_controller_for(services, 0.5)
         armed = subprocess.run(arm, capture_output=True, text=True, timeout=60)
         assert armed.returncode == 0 and "re-armed at tick" in armed.stdout, armed.stderr
@@ -299,7 +305,8 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -
     in_time = trace.seq[np.isfinite(trace.rtt_us)]
     after, while_safe = in_time[in_time > rearmed], in_time[(in_time > tripped) & (in_time <= rearmed)]
     assert after.size >= 500, f"re-armed at tick {rearmed} of {scenario.steps}, {after.size} torques in time after"
-    limits = gateway_of(scenario, load_robot("two-link"), trace.q[0]).limits
+    robot = load_robot("two-link")
+    limits = gateway_of(scenario, robot, trace.q[0], robot.torque_limit).limits
     commanded = dict(zip(trace.seq, trace.tau))
     applied = dict(zip(trace.seq, trace.tau_applied))
 
@@ -309,6 +316,18 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state(tmp_path: Path) -
 
     assert np.mean([follows_the_controller(s) for s in while_safe]) < 0.1  # the check tells the two apart
     assert all(follows_the_controller(s) for s in after)
+    # Every State while held said so, and the controller, told, did not wind up its integrator:
+    # in the second after the re-arm it tracks within twice its largest error before the stop
+    # (1.39 rad against 0.077 when it integrated through the hold), with no torque step beyond
+    # the rate limit.
+    held = (trace.seq > tripped) & (trace.seq < rearmed)
+    assert trace.safe[held].all() and not trace.safe[trace.seq >= rearmed].any()
+    error = np.abs(trace.q_d - trace.q)
+    second_after = (trace.seq > rearmed) & (trace.seq <= rearmed + 1000)
+    worst_after, worst_before = error[second_after].max(), error[trace.seq < stopped_at].max()
+    assert worst_after <= 2 * worst_before, (worst_after, worst_before)
+    steps = np.abs(np.diff(trace.tau_applied[trace.seq >= rearmed], axis=0))
+    assert steps.max() <= scenario.gateway.torque_rate_limit * scenario.period + 1e-9, steps.max()
     # As root, the loop's two ends ran under SCHED_FIFO; the recorder, niced, at normal priority.
     if os.geteuid() == 0:
         assert policies == {"plant": os.SCHED_FIFO, "controller": os.SCHED_FIFO, "recorder": os.SCHED_OTHER}

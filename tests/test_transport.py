@@ -19,6 +19,12 @@ from ctm.transport import PeerError, decode, non_finite_field, open_node, publis
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 
 
+def state(seq: int, q: list[float], **fields: object) -> State:
+    """A State as a plant sends it before its first Torque is due: nothing applied yet."""
+    return State(seq=seq, t=seq * 1e-3, q=q, safe=False, applied=[], applied_seq=-1, applied_as="initial",
+                 misses=0, **fields)
+
+
 def test_keys_of_a_run() -> None:
     assert data_key("r1", "state") == "ctm/r1/state"
     assert set(data_keys("r1").values()) == {f"ctm/r1/{k}" for k in ("state", "torque", "telemetry", "truth", "event")}
@@ -75,13 +81,14 @@ def test_lockstep_blocks_and_realtime_puts_the_loop_first() -> None:
 def test_decode_reports_garbage_instead_of_raising() -> None:
     message, why = decode("torque", b"\xc1 not msgpack")
     assert message is None and "undecodable torque" in why
-    assert decode("torque", CODECS["torque"].encode(Torque(3, [1.0, 2.0]))) == (Torque(3, [1.0, 2.0]), "")
+    sent = Torque(seq=3, t=0.003, tau=[1.0, 2.0])
+    assert decode("torque", CODECS["torque"].encode(sent)) == (sent, "")
 
 
 def test_non_finite_fields_are_named() -> None:
-    assert non_finite_field(State(1, 0.0, [0.0, float("nan")])) == "q"
-    assert non_finite_field(State(1, 0.0, [0.0], rtt_us=float("inf"))) == "rtt_us"
-    assert non_finite_field(State(1, 0.0, [0.0], None, None)) == ""
+    assert non_finite_field(state(1, [0.0, float("nan")])) == "q"
+    assert non_finite_field(state(1, [0.0], rtt_us=float("inf"))) == "rtt_us"
+    assert non_finite_field(state(1, [0.0])) == ""
 
 
 def pair(stack: ExitStack, run: str, peer: str = "controller") -> tuple:
@@ -101,9 +108,9 @@ def test_nodes_find_each_other_and_carry_messages() -> None:
         controller.announce()
         plant.wait_for(["controller"], 5.0)
         controller.wait_for(["plant"], 5.0)
-        torques.put(CODECS["torque"].encode(Torque(7, [0.5])))
+        torques.put(CODECS["torque"].encode(Torque(seq=7, t=0.007, tau=[0.5])))
         kind, payload, received = plant.next(5.0)
-        assert kind == "torque" and CODECS["torque"].decode(payload) == Torque(7, [0.5])
+        assert kind == "torque" and CODECS["torque"].decode(payload).tau == [0.5]
         assert received <= time.perf_counter_ns()
 
 

@@ -25,7 +25,7 @@ END_GRACE_S = 0.2
 
 def state_problem(state: State, dof: int) -> str:
     """Why the controller cannot use `state` ("" if it can)."""
-    for name, values in (("q", state.q), ("dq", state.dq)):
+    for name, values in (("q", state.q), ("dq", state.dq), ("applied", state.applied or None)):
         if values is not None and len(values) != dof:
             return f"State {state.seq}: {len(values)} values of {name} for {dof} joints"
     field = non_finite_field(state)

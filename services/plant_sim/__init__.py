@@ -1,1 +1,1 @@
-"""The simulated plant behind the gateway contract: `ctm serve plant`."""
+"""The simulators, Pinocchio and MuJoCo, as drives of the gateway runtime (services/gateway)."""

@@ -2,8 +2,9 @@
 
 It announces itself only once it sees the plant and the controller, that is once it has a link
 to each (peers do not forward for each other), so the plant's tick 0 finds it subscribed to
-both. It finalises the log when the plant's end (or abort) Event has come and every State,
-Torque, Telemetry and Truth of the announced ticks is in, or GRACE_S after that Event; on
+both. It finalises the log when the plant's end (or abort) Event has come and every message of
+the announced ticks is in, on every channel the plant's start Event announced (no Truth from a
+drive without ground truth), or GRACE_S after that Event; on
 SIGTERM or SIGINT too, once it has written what had already arrived. A message it cannot
 decode, or one with a NaN that the JSON log cannot carry, goes into the log as an Event
 instead: never a crash, never a log that cannot be read.
@@ -19,7 +20,7 @@ import msgspec
 import zenoh
 
 from common.keys import run_wildcard
-from common.messages import CODECS, Event
+from common.messages import CODECS, TICK_KINDS, Event
 from common.scenario import Scenario
 from ctm.live import LiveView
 from ctm.log import LogWriter
@@ -29,7 +30,6 @@ GRACE_S = 2.0
 # The recorder is off the loop's path and its inbox is unbounded: on a small machine, let the
 # plant and the controller have the CPU first (fewer realtime misses, faster lockstep).
 NICENESS = 10
-TICK_KINDS = ("state", "torque", "telemetry", "truth")
 
 
 def loggable(kind: str, payload: bytes) -> tuple[str, msgspec.Struct]:
@@ -37,7 +37,7 @@ def loggable(kind: str, payload: bytes) -> tuple[str, msgspec.Struct]:
     message, why = decode(kind, payload) if kind in CODECS else (None, f"message on unknown key {kind}")
     if message is not None and (field := non_finite_field(message)):
         why = f"{kind} with a non-finite {field}, which JSON cannot carry: not logged"
-    return ("event", Event(0.0, "recorder", "rejected", why)) if why else (kind, message)
+    return ("event", Event(t=0.0, source="recorder", kind="rejected", detail=why)) if why else (kind, message)
 
 
 class Recording:
@@ -48,6 +48,7 @@ class Recording:
         self.to_wall = time.time_ns() - time.perf_counter_ns()  # MCAP log times are wall clock, arrivals monotonic
         self.closing: Event | None = None  # the plant's end or aborted Event
         self.finish_by = float("inf")  # GRACE_S after it
+        self.channels = TICK_KINDS  # what the plant's start Event announces (a drive without truth has none)
 
     def write(self, item: Received) -> None:
         kind, message = loggable(item[0], item[1])
@@ -55,8 +56,11 @@ class Recording:
         data = self.writer.write(kind, message, log_time)
         if self.live is not None:
             self.live.log(kind, data, log_time)
-        if kind == "event" and message.source == "plant" and message.kind in ("end", "aborted"):
-            self.closing, self.finish_by = message, time.monotonic() + GRACE_S
+        if kind == "event" and message.source == "plant":
+            if message.kind == "start" and message.channels:
+                self.channels = tuple(message.channels)
+            elif message.kind in ("end", "aborted"):
+                self.closing, self.finish_by = message, time.monotonic() + GRACE_S
 
     def time_left(self) -> float | None:
         """How long to wait for the next message: without a closing Event, as long as it takes."""
@@ -66,7 +70,7 @@ class Recording:
         """Every tick the closing Event announced is in, or the grace time is over."""
         return self.closing is not None and (
             time.monotonic() >= self.finish_by
-            or all(self.writer.counts[kind] >= self.closing.seq for kind in TICK_KINDS))
+            or all(self.writer.counts[kind] >= self.closing.seq for kind in self.channels))
 
 
 def record(node: Node, writer: LogWriter, live: LiveView | None = None) -> Event:

@@ -45,6 +45,12 @@ def rearm_key(run: str) -> str:
     return f"{ROOT}/{check_run_id(run)}/rearm"
 
 
+def scenario_key(run: str) -> str:
+    """The plant's queryable that answers with the run's resolved scenario (JSON), for a controller
+    written outside ctm that must build itself from the run it joins."""
+    return f"{ROOT}/{check_run_id(run)}/scenario"
+
+
 def run_wildcard(run: str) -> str:
     """Everything a run publishes (what the recorder subscribes to)."""
     return f"{ROOT}/{check_run_id(run)}/**"

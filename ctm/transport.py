@@ -26,7 +26,7 @@ import time
 from collections import deque
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Mapping, Sequence
+from typing import Callable, Iterator, Mapping, Sequence
 
 import msgspec
 import zenoh
@@ -52,7 +52,7 @@ EMBEDDED: dict = {
     },
 }
 ALIVE = "alive"  # inbox tag of a liveliness change, beside the message kinds
-QUERY = "query"  # inbox tag of a query to one of the node's queryables (the payload is the Query)
+QUERY = "query"  # inbox tag of a query to one of the node's queryables: (QUERY, query, its key expression)
 POLL_S = 0.2  # how often a blocked loop looks at the stop flag
 
 
@@ -106,6 +106,7 @@ class Node:
         self.required: frozenset[str] = frozenset()
         self.stopping = False
         self._held: deque[Received] = deque()
+        self._handlers: dict[str, Callable[[zenoh.Query], None]] = {}
         self._declared = [session.liveliness().declare_subscriber(tokens_of_run(run), self._on_token, history=True)]
         self._events = self.publisher("event")
 
@@ -122,11 +123,12 @@ class Node:
         """Deliver the messages under `key_expr` to the inbox, tagged with their kind (or key)."""
         self._declared.append(self.session.declare_subscriber(key_expr, self._on_sample))
 
-    def answer(self, key_expr: str) -> None:
-        """Deliver the queries on `key_expr` to the inbox as (QUERY, query, time); whoever takes
-        one replies to it from its own loop, in a `with query:` block."""
+    def answer(self, key_expr: str, handler: Callable[[zenoh.Query], None]) -> None:
+        """Answer the queries on `key_expr` with `handler`, called from the service's own loop (the
+        callback only queues the query) whenever it waits for a message, at the start too."""
+        self._handlers[key_expr] = handler
         self._declared.append(self.session.declare_queryable(
-            key_expr, lambda query: self.inbox.put((QUERY, query, time.perf_counter_ns()))))
+            key_expr, lambda query: self.inbox.put((QUERY, query, key_expr))))
 
     def publisher(self, kind: str) -> zenoh.Publisher:
         return self.session.declare_publisher(self.keys[kind], **publisher_options(kind, self.mode))
@@ -154,7 +156,7 @@ class Node:
 
     def _take(self, deadline: float | None) -> Received | None:
         """The next data message before `deadline` (monotonic s; None: no limit), or None: either
-        the time is up or a liveliness change was handled, so the caller looks at `peers` again."""
+        the time is up, or a liveliness change or a query was handled, so the caller looks again."""
         if self.stopping:
             raise Stopped()
         left = POLL_S if deadline is None else min(POLL_S, deadline - time.monotonic())
@@ -164,6 +166,10 @@ class Node:
             return None
         if item[0] == ALIVE:
             self._on_liveliness(item[1], item[2])
+            return None
+        if item[0] == QUERY:
+            with item[1] as query:
+                self._handlers[item[2]](query)
             return None
         return item
 

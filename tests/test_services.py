@@ -23,12 +23,12 @@ import numpy as np
 import pytest
 import zenoh
 
-from common.keys import rearm_key
+from common.keys import rearm_key, scenario_key
 from ctm.inproc import run_inproc
 from common.messages import CODECS, Torque
 from common.metrics import evaluate
 from common.robots import load_robot
-from common.scenario import ScenarioError, load_scenario, to_json
+from common.scenario import ScenarioError, from_json, load_scenario, to_json
 from common.setup import gateway_of
 from ctm.launch import LaunchError, Services, commands, free_port, run_distributed
 from ctm.log import read_log
@@ -91,6 +91,9 @@ def test_malformed_messages_are_counted_and_reported_not_fatal(tmp_path: Path) -
         # Join the run as an outsider and feed the plant and the controller malformed messages.
         with open_node("injector", run, "lockstep", zenoh_config(connect=[endpoint], env={})) as node:
             node.wait_for(["plant", "controller", "recorder"], 60.0)  # the recorder logs the rejections
+            # An outsider (a controller written without ctm, say) gets the run's scenario from the plant.
+            (reply,) = node.session.get(scenario_key(run), timeout=10.0)
+            assert from_json(reply.ok.payload.to_bytes()) == scenario
             torques, states = node.publisher("torque"), node.publisher("state")
             torques.put(b"\xc1 not a torque")
             torques.put(CODECS["torque"].encode(Torque(seq=10**6, t=0.0, tau=[float("nan")])))

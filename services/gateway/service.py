@@ -25,14 +25,14 @@ import time
 import zenoh
 
 from common.drive import Drive, DriveFault, Reading
-from common.keys import rearm_key
+from common.keys import rearm_key, scenario_key
 from common.loop import DelayLine, PlantSide
 from common.messages import CODECS, TICK_KINDS, State, Torque, Truth
-from common.scenario import Scenario
+from common.scenario import Scenario, to_json
 from common.setup import robot_of
 from ctm.clock import wait_until
 from ctm.scheduling import tighten_timer_slack
-from ctm.transport import QUERY, Node, PeerError, Stopped, decode, open_node
+from ctm.transport import Node, PeerError, Stopped, decode, open_node
 from services.gateway.drives import open_drive
 
 PROGRESS_S = 0.5
@@ -118,14 +118,13 @@ class Progress:
 
 def rearm(query: zenoh.Query, plant: PlantSide, out: Outputs) -> None:
     """Answer `ctm arm`: enable the drive and leave the safe state if the gateway is in it, and say what was done."""
-    with query:
-        if plant.gateway is not None and plant.gateway.safe:
-            plant.drive.enable()
-            plant.gateway.rearm()
-            out.events(plant.t, plant.k, [("rearmed", f"re-armed at tick {plant.k}")])
-            query.reply(query.key_expr, f"re-armed at tick {plant.k}".encode())
-        else:
-            query.reply_err(f"not in the safe state (tick {plant.k}): nothing to re-arm".encode())
+    if plant.gateway is not None and plant.gateway.safe:
+        plant.drive.enable()
+        plant.gateway.rearm()
+        out.events(plant.t, plant.k, [("rearmed", f"re-armed at tick {plant.k}")])
+        query.reply(query.key_expr, f"re-armed at tick {plant.k}".encode())
+    else:
+        query.reply_err(f"not in the safe state (tick {plant.k}): nothing to re-arm".encode())
 
 
 def torque_for(node: Node, plant: PlantSide, out: Outputs, seq: int, timeout: float) -> Torque:
@@ -134,9 +133,6 @@ def torque_for(node: Node, plant: PlantSide, out: Outputs, seq: int, timeout: fl
         item = node.next(timeout)
         if item is None:
             raise PeerError(f"no Torque {seq} from the controller of run {node.run} within {timeout:g} s")
-        if item[0] == QUERY:
-            rearm(item[1], plant, out)
-            continue
         torque, why = decode("torque", item[1])
         if torque is not None and torque.seq != seq:
             why = f"Torque {torque.seq} while Torque {seq} was awaited"
@@ -163,9 +159,6 @@ def due_torque(node: Node, plant: PlantSide, out: Outputs, due: int) -> tuple[To
     arrival time, and how many Torques came too late to be used."""
     chosen, received, late = None, 0, 0
     while (item := node.next(0)) is not None:
-        if item[0] == QUERY:
-            rearm(item[1], plant, out)
-            continue
         torque, why = decode("torque", item[1])
         if torque is None:
             out.events(plant.t, plant.k, [plant.gateway.reject(why)])
@@ -210,9 +203,9 @@ def leave_after_the_recorder(node: Node) -> None:
         print(f"plant: the recorder of run {node.run} did not finish within {FINISH_TIMEOUT_S:g} s", file=sys.stderr)
 
 
-def serve(node: Node, plant: PlantSide, progress: Progress, peer_timeout: float) -> None:
+def serve(node: Node, plant: PlantSide, out: Outputs, progress: Progress, peer_timeout: float) -> None:
     """The run, from the start Event to the closing one."""
-    scenario, out = plant.scenario, Outputs(node)
+    scenario = plant.scenario
     channels = [kind for kind in TICK_KINDS if kind != "truth" or plant.drive.has_truth]
     realtime = scenario.clock.mode == "realtime"
     if realtime:
@@ -242,13 +235,15 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float
     try:
         with open_node("plant", run, scenario.clock.mode, config) as node:
             node.subscribe(node.keys["torque"])
-            node.answer(rearm_key(run))
+            out = Outputs(node)
+            node.answer(rearm_key(run), lambda query: rearm(query, plant, out))
+            node.answer(scenario_key(run), lambda query: query.reply(query.key_expr, to_json(scenario)))
             node.announce()
             node.wait_for(("controller", "recorder"), peer_timeout)
             node.required = frozenset({"controller", "recorder"})
             drive.enable()
             try:
-                serve(node, plant, Progress(plant.steps, progress), peer_timeout)
+                serve(node, plant, out, Progress(plant.steps, progress), peer_timeout)
             except DriveFault:
                 try_to_hold(drive)
                 raise

@@ -75,6 +75,13 @@ class Gateway:
         self.counts["rejected"] += 1
         return ("rejected", reason)
 
+    def forged(self, what: str) -> list[tuple[str, str]]:
+        """A Torque without the run's authenticator: counted, never applied; reported the first time."""
+        self.counts["forged"] += 1
+        if self.counts["forged"] > 1:
+            return []
+        return [("forged", f"{what} without the run's authenticator: never applied (any more are counted)")]
+
     def initial(self) -> Decision:
         """Before the first Torque is due: hold the initial torque."""
         return Decision(self.held.copy(), -1, "initial")
@@ -90,6 +97,7 @@ class Gateway:
             applied_as = "safe" if self.safe else self._take(torque)
         else:
             self.consecutive_misses += 1
+            self.counts["max_consecutive_misses"] = max(self.counts["max_consecutive_misses"], self.consecutive_misses)
             self.since_valid += self.period
             self.counts["missed"] += 1
             applied_as = "safe" if self.safe else "held"

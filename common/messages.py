@@ -86,7 +86,9 @@ class Counts(msgspec.Struct, frozen=True, kw_only=True):
     """What a plant's gateway counted over a run."""
 
     missed: int = 0  # deadline misses: no valid Torque due by its tick
+    max_consecutive_misses: int = 0  # the longest streak of them
     rejected: int = 0  # Torques refused: undecodable, wrong length, non-finite, wrong seq
+    forged: int = 0  # Torques without the run's authenticator (common/auth.py), never applied
     clamped: int = 0  # Torques applied within the torque or rate limits instead of as sent
     watchdog: int = 0  # times the watchdog put the drive in its safe state
     rearmed: int = 0  # times `ctm arm` took it out again

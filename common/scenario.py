@@ -1,20 +1,33 @@
 """Scenarios: a TOML file decoded by msgspec into typed structs.
 
-A field given as one number applies to every joint; a list gives one value per joint. A bad
-field is a `ScenarioError` that names its path (`$.control.wc`) and what is wrong with it.
+A field given as one number applies to every joint; a list gives one value per joint. Every
+number has its rule in its type (finite; positive; at least one tick …), so that msgspec checks
+the whole scenario when it is decoded: a bad field is a `ScenarioError` that names its path
+(`$.control.wc`) and the rule, before anything runs.
 """
 
 from __future__ import annotations
 
 import importlib.resources
+import sys
 import tomllib
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Annotated, Literal, Sequence
 
 import msgspec
 import numpy as np
+from msgspec import Meta
 
-PerJoint = float | list[float]
+# msgspec has no "finite" constraint: bounding by the largest float refuses inf, and NaN fails
+# every comparison, so it is refused by any bound.
+_BIG = sys.float_info.max
+Finite = Annotated[float, Meta(ge=-_BIG, le=_BIG)]
+Positive = Annotated[float, Meta(gt=0.0, le=_BIG)]
+NonNegative = Annotated[float, Meta(ge=0.0, le=_BIG)]
+PerJoint = Finite | list[Finite]
+MAX_TICKS = 10**8  # a run's tables are held in memory: 28 hours at 1 kHz
+PositivePerJoint = Positive | list[Positive]
+NonNegativePerJoint = NonNegative | list[NonNegative]
 Method = Literal["CV", "FD", "OB", "CDL", "PM"]
 METHODS: tuple[str, ...] = ("CV", "FD", "OB", "CDL", "PM")
 
@@ -28,7 +41,7 @@ class Spec(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, frozen=True
 
 
 class Initial(Spec):
-    q: list[float] | None = None  # None: the robot's home pose
+    q: list[Finite] | None = None  # None: the robot's home pose
     dq: PerJoint = 0.0
     observer: Literal["measured", "zero"] = "measured"  # q̂(0) = q(0), or q̂(0) = 0 as in Section V-A
 
@@ -38,88 +51,97 @@ class Trajectory(Spec):
 
     kind: Literal["quintic", "exponential", "hold"] = "quintic"
     start: Literal["initial", "zero"] = "initial"  # q_d(0) = q(0), or q_d(0) = 0 as in Section V-A
-    target: list[float] | None = None
+    target: list[Finite] | None = None
     offset: PerJoint = 0.0
-    duration: float = 2.0  # quintic: time to reach the target [s]
-    time_constant: PerJoint = 0.5  # exponential: 1/λ of (1 + λt + λ²t²/2)·e^(−λt) [s]
+    duration: Positive = 2.0  # quintic: time to reach the target [s]
+    time_constant: PositivePerJoint = 0.5  # exponential: 1/λ of (1 + λt + λ²t²/2)·e^(−λt) [s]
 
 
 class Disturbance(Spec):
     """External torque τ_d; every kind is bounded per joint by `magnitude` [N·m]."""
 
     kind: Literal["none", "constant", "step", "sinusoids", "noise"] = "none"
-    magnitude: PerJoint = 0.0
-    start: float = 0.0  # step: onset time [s]
-    frequencies: list[float] = msgspec.field(default_factory=lambda: [0.5, 1.3, 2.9])  # sinusoids [Hz]
-    bandwidth: float = 5.0  # noise: low-pass cut-off [Hz]
+    magnitude: NonNegativePerJoint = 0.0
+    start: NonNegative = 0.0  # step: onset time [s]
+    frequencies: list[Positive] = msgspec.field(default_factory=lambda: [0.5, 1.3, 2.9])  # sinusoids [Hz]
+    bandwidth: Positive = 5.0  # noise: low-pass cut-off [Hz]
     seed: int = 0
 
 
 class Sensors(Spec):
-    encoder_resolution: float = 0.0  # rad per count; 0: exact positions
-    tachometer_noise: PerJoint = 0.0  # standard deviation of the measured q̇ [rad/s]
+    encoder_resolution: NonNegative = 0.0  # rad per count; 0: exact positions
+    tachometer_noise: NonNegativePerJoint = 0.0  # standard deviation of the measured q̇ [rad/s]
     seed: int = 0
 
 
 class Mismatch(Spec):
     """How the simulated robot differs from the controller's nominal model."""
 
-    inertia_scale: PerJoint = 1.0  # per link: mass and inertia of the true robot / nominal
-    payload_mass: float = 0.0  # point mass on the last link [kg]
-    payload_com: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])  # in the last link's frame [m]
-    viscous: PerJoint = 0.0  # [N·m·s/rad]
-    coulomb: PerJoint = 0.0  # [N·m]
-    coulomb_smoothing: float = 0.01  # velocity scale of tanh(q̇/ε) [rad/s]
+    inertia_scale: PositivePerJoint = 1.0  # per link: mass and inertia of the true robot / nominal
+    payload_mass: NonNegative = 0.0  # point mass on the last link [kg]
+    payload_com: Annotated[list[Finite], Meta(min_length=3, max_length=3)] = msgspec.field(
+        default_factory=lambda: [0.0, 0.0, 0.0])  # in the last link's frame [m]
+    viscous: NonNegativePerJoint = 0.0  # [N·m·s/rad]
+    coulomb: NonNegativePerJoint = 0.0  # [N·m]
+    coulomb_smoothing: Positive = 0.01  # velocity scale of tanh(q̇/ε) [rad/s]
 
 
 class Control(Spec):
     """Method and gains. K and L come from (ω_c, ω_o) by (21), (22) unless given explicitly."""
 
     method: Method = "PM"
-    wc: PerJoint = 10.0
-    wo: PerJoint = 30.0
-    lpsi: PerJoint = 21600.0
-    kp: PerJoint | None = None
-    kv: PerJoint | None = None
-    lp: PerJoint | None = None
-    lv: PerJoint | None = None
-    fd_cutoff: float = 100.0  # FD's low-pass cut-off [Hz] (libfranka's default)
-    cdl_gamma: PerJoint | None = None  # CDL's Q(s) = γ/p(s); None: γ = L_ψ (PM-equivalent)
+    wc: PositivePerJoint = 10.0
+    wo: PositivePerJoint = 30.0
+    lpsi: PositivePerJoint = 21600.0
+    kp: PositivePerJoint | None = None
+    kv: PositivePerJoint | None = None
+    lp: PositivePerJoint | None = None
+    lv: PositivePerJoint | None = None
+    fd_cutoff: Positive = 100.0  # FD's low-pass cut-off [Hz] (libfranka's default)
+    cdl_gamma: PositivePerJoint | None = None  # CDL's Q(s) = γ/p(s); None: γ = L_ψ (PM-equivalent)
     discretisation: Literal["exact", "euler"] = "exact"
     allow_unstable: bool = False  # run even if the sampled closed loop is unstable
 
 
 class Clock(Spec):
     mode: Literal["lockstep", "realtime"] = "lockstep"
-    rate: float = 1000.0  # [Hz]
-    delay: int = 0  # lockstep: ticks between Torque k and its application; realtime is always 1
+    rate: Annotated[float, Meta(gt=0.0, le=100_000.0)] = 1000.0  # [Hz]
+    delay: Annotated[int, Meta(ge=0)] = 0  # lockstep: ticks between Torque k and its application; realtime is always 1
 
 
 class Gateway(Spec):
-    torque_limit: PerJoint | None = None  # None: the URDF's effort limits [N·m]
-    torque_rate_limit: float = 1000.0  # [N·m/s]; 0 disables (libfranka uses 1000)
-    watchdog_misses: int = 20  # consecutive deadline misses before the safe state
-    watchdog_timeout: float = 0.1  # no valid torque for this long [s] before the safe state
+    torque_limit: NonNegativePerJoint | None = None  # None: the drive's limits (a simulator: the URDF's) [N·m]
+    torque_rate_limit: NonNegative = 1000.0  # [N·m/s]; 0 disables (libfranka uses 1000)
+    watchdog_misses: Annotated[int, Meta(ge=1)] = 20  # consecutive deadline misses before the safe state
+    watchdog_timeout: Positive = 0.1  # no valid torque for this long [s] before the safe state
 
 
 class Plant(Spec):
     """What sits behind the gateway: a drive (`ctm drives` lists them) and its own settings."""
 
     drive: str = "pinocchio"  # a registered name (pinocchio, mujoco, cia402, …) or module:Class
-    substeps: int = 4  # the simulators' RK4 steps per tick
+    substeps: Annotated[int, Meta(ge=1)] = 4  # the simulators' RK4 steps per tick
     # The simulators' safe state, a position hold as a drive's quick stop holds: gravity compensation
     # + safe_stiffness × (where the hold began − q) − safe_damping × q̇.
-    safe_stiffness: PerJoint = 100.0  # [N·m/rad]
-    safe_damping: PerJoint = 2.0  # [N·m·s/rad]
+    safe_stiffness: NonNegativePerJoint = 100.0  # [N·m/rad]
+    safe_damping: NonNegativePerJoint = 2.0  # [N·m·s/rad]
     options: dict[str, object] = {}  # the drive's own settings (a CAN channel, node ids, …), checked by it
+
+
+class Outcome(Spec):
+    """Above these, a run that went to its end is `degraded` rather than `ok` (common/outcome.py)."""
+
+    max_miss_share: NonNegative = 0.01  # deadline misses per tick
+    max_clamp_share: NonNegative = 0.01  # Torques applied clamped, per tick
+    max_rejected: Annotated[int, Meta(ge=0)] = 0  # Torques rejected (malformed) or forged
 
 
 class Scenario(Spec):
     name: str = "custom"
     description: str = ""
     robot: str = "two-link"
-    duration: float = 5.0  # [s]
-    steady_window: float = 1.0  # steady-state error: mean |e| over the last this many seconds
+    duration: Positive = 5.0  # [s]
+    steady_window: Positive = 1.0  # steady-state error: mean |e| over the last this many seconds
     initial: Initial = Initial()
     trajectory: Trajectory = Trajectory()
     disturbance: Disturbance = Disturbance()
@@ -129,6 +151,12 @@ class Scenario(Spec):
     clock: Clock = Clock()
     gateway: Gateway = Gateway()
     plant: Plant = Plant()
+    outcome: Outcome = Outcome()
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.duration * self.clock.rate <= MAX_TICKS:
+            raise ValueError(f"duration × clock.rate must give between 1 and {MAX_TICKS:.0e} ticks, got "
+                             f"{self.duration} s × {self.clock.rate} Hz")
 
     @property
     def period(self) -> float:
@@ -201,7 +229,14 @@ def from_dict(table: dict, source: str = "scenario") -> Scenario:
     try:
         return msgspec.convert(table, Scenario)
     except msgspec.ValidationError as err:
-        raise ScenarioError(f"{source}: {err}") from None
+        raise ScenarioError(f"{source}: {readable(str(err))}") from None
+
+
+def readable(message: str) -> str:
+    """msgspec's message, with the bound that stands for "finite" said in words."""
+    for bound in (f">= {-_BIG}", f"<= {_BIG}"):
+        message = message.replace(f"Expected `float` {bound}", "Expected a finite number")
+    return message
 
 
 def load_scenario(source: str, overrides: Sequence[str] = ()) -> Scenario:

@@ -75,11 +75,7 @@ def reference_of(scenario: Scenario, robot: Robot) -> Reference:
     start = initial_q(scenario, robot) if tr.start == "initial" else np.zeros(dof)
     target = (per_joint(tr.target, dof, "trajectory.target") if tr.target is not None
               else start + per_joint(tr.offset, dof, "trajectory.offset"))
-    if tr.kind == "quintic" and tr.duration <= 0.0:
-        raise ScenarioError(f"trajectory.duration: must be positive, got {tr.duration}")
     tc = per_joint(tr.time_constant, dof, "trajectory.time_constant")
-    if tr.kind == "exponential" and np.any(tc <= 0.0):
-        raise ScenarioError("trajectory.time_constant: must be positive")
     return Reference(tr.kind, start, target, tr.duration, tc)
 
 
@@ -96,11 +92,7 @@ def controller_of(scenario: Scenario, robot: Robot | None = None) -> ComputedTor
 
 def _mismatch_of(scenario: Scenario, dof: int) -> dict:
     m = scenario.mismatch
-    if len(m.payload_com) != 3:
-        raise ScenarioError(f"mismatch.payload_com: expected 3 coordinates, got {len(m.payload_com)}")
     scale = per_joint(m.inertia_scale, dof, "mismatch.inertia_scale")
-    if np.any(scale <= 0.0):
-        raise ScenarioError("mismatch.inertia_scale: must be positive")
     return {"inertia_scale": scale, "payload_mass": m.payload_mass, "payload_com": np.array(m.payload_com)}
 
 
@@ -148,7 +140,15 @@ def gateway_of(scenario: Scenario, nominal: Robot, q0: np.ndarray, drive_limit: 
 
 
 def validate(scenario: Scenario) -> None:
-    """Build the controller's side of the run once, so that every ScenarioError surfaces before
-    anything starts (the drive's side is checked by `services.gateway.drives.check`)."""
+    """Build what the scenario describes once, so that every ScenarioError (a per-joint list of the
+    wrong length, gains that fail the stability check …) surfaces before anything starts. The
+    drive's own side is checked by `services.gateway.drives.check`."""
     robot = robot_of(scenario)
     controller_of(scenario, robot)
+    physics_of(scenario, robot, "pinocchio")  # the simulators' fields, whichever drive runs
+    disturbance_of(scenario, robot.dof)
+    sensors_of(scenario, robot.dof)
+    for table, field in (("plant", "safe_stiffness"), ("plant", "safe_damping"), ("sensors", "tachometer_noise"),
+                         ("gateway", "torque_limit")):
+        if (value := getattr(getattr(scenario, table), field)) is not None:
+            per_joint(value, robot.dof, f"{table}.{field}")

@@ -187,13 +187,21 @@ def mcap_path(out_dir: Path, run_id: str) -> Path:
 
 def record_inproc(scenario: Scenario, path: Path, run_id: str) -> Path:
     """Plant and controller in this process (`run_inproc`), every message into an MCAP."""
-    from ctm.inproc import run_inproc  # the numerical core, loaded by the runs, not by `ctm` itself
+    from common.drive import capabilities
+    from common.messages import TICK_KINDS, Event
     from common.setup import validate
+    from ctm.inproc import run_inproc  # the numerical core, loaded by the runs, not by `ctm` itself
+    from services.gateway.drives import drive_class
 
     validate(scenario)  # before the writer: a rejected scenario leaves no file
     writer = LogWriter(path, scenario, run_id)
-    # Lockstep has no wall clock: log time is simulated time.
-    run_inproc(scenario, lambda kind, message, t: writer.write(kind, message, round(t * 1e9)))
+    # As the recorder logs a run: log time is tick 0's wall-clock time plus the simulated time.
+    tick0 = time.time_ns()
+    truth = capabilities(drive_class(scenario.plant.drive))["truth"]
+    start = Event(t=0.0, source="plant", kind="start", detail=f"{scenario.steps} ticks, in process", seq=0,
+                  wall_ns=tick0, channels=[kind for kind in TICK_KINDS if truth or kind != "truth"])
+    writer.write("event", start, tick0)
+    run_inproc(scenario, lambda kind, message, t: writer.write(kind, message, tick0 + round(t * 1e9)))
     writer.close()
     return path
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from enum import Enum
 from pathlib import Path
@@ -10,6 +11,7 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from common.scenario import ScenarioError, builtin_names, load_scenario
 from ctm.serve import serve
@@ -74,12 +76,15 @@ def gains(
 ) -> None:
     """Check a gain set: A_F and A_L eigenvalues, the Routh bound, the sampled closed loop.
 
-    Exits 0 when every check passes, 1 when any fails."""
+    Exits 0 when every check passes, 1 when any fails, 2 for invalid input (a bandwidth ≤ 0, say)."""
     import numpy as np
 
     from common.methods import Gains, make_estimate
     from common.stability import check
 
+    for name, value in (("--wc", wc), ("--wo", wo), ("--lpsi", lpsi), ("--rate", rate), ("--inertia-scale", inertia_scale)):
+        if not (math.isfinite(value) and value > 0):
+            fail(f"{name} must be a finite number > 0, got {value:g}: invalid input, not a gain set to check")
     if delay < 0:
         fail("--delay must be 0 or more")
     g = Gains.from_bandwidths(np.array([wc]), np.array([wo]), np.array([lpsi]))
@@ -127,11 +132,12 @@ def run(
                                               "(default 20 where allowed; 0: normal scheduling)")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
 ) -> None:
-    """Run a scenario and print its per-joint metrics."""
-    from ctm.inproc import run_inproc
+    """Run a scenario and print its per-joint metrics and outcome. Exits 0 if the outcome is ok, 3 if
+    it is degraded, safe-state or aborted, 2 for invalid input, 1 if the run failed before it had a
+    log, 130 or 143 if Ctrl-C or SIGTERM stopped it (after finalising the log)."""
     from common.metrics import evaluate
-
-    from ctm.launch import LaunchError, run_distributed
+    from ctm.inproc import run_inproc
+    from ctm.launch import LaunchError, OutputError, run_distributed
 
     if inproc and live is not None:
         fail("--live shows a distributed run; drop --inproc")
@@ -139,13 +145,18 @@ def run(
     try:
         result = (evaluate(run_inproc(chosen)) if inproc
                   else run_distributed(chosen, out, progress=not as_json, live=live, rt_priority=rt_priority))
-    except (ScenarioError, LaunchError) as err:
+    except (ScenarioError, OutputError) as err:
         fail(str(err))
+    except LaunchError as err:
+        fail(str(err), code=1)
+    if "failure" in result:
+        err_console.print(f"[yellow]the run did not end cleanly:[/yellow]\n{escape(result['failure'])}", highlight=False)
     show(result, as_json)
+    raise typer.Exit(128 + result["signal"] if "signal" in result else 0 if result["outcome"] == "ok" else 3)
 
 
 def show(result: dict, as_json: bool) -> None:
-    from ctm.tables import metrics_table, timing_line
+    from ctm.tables import metrics_table, outcome_line, timing_line
 
     if as_json:
         print(json.dumps(result))
@@ -155,6 +166,7 @@ def show(result: dict, as_json: bool) -> None:
         console.print(f"{key.replace('_', ' ')}: absent, {why}", highlight=False)
     if result.get("mode") == "realtime" or result.get("deadline_misses"):
         console.print(timing_line(result))
+    console.print(outcome_line(result), highlight=False)
     if result.get("mcap"):
         console.print(f"log: {result['mcap']}")
 
@@ -207,6 +219,19 @@ def drives(as_json: Annotated[bool, typer.Option("--json", help="print a JSON li
         marks = [("yes" if row[key] else "no") if key in row else "?" for key in ("lockstep", "velocity", "truth", "clock")]
         table.add_row(row["name"], *marks, str(row.get("latency", "?")), row.get("description") or row.get("error", ""))
     console.print(table)
+
+
+@app.command()
+def key(out: Annotated[Path, typer.Option(help="the key file to write (readable by you only)")]) -> None:
+    """Make a run key: give the same file to a run's plant, controller and recorder (`--key-file`),
+    which then accept only each other's messages. `ctm run` makes one per run by itself."""
+    from ctm.runkey import write_key
+
+    try:
+        write_key(out)
+    except OSError as err:
+        fail(f"--out {out}: {err.strerror or err}")
+    console.print(f"wrote a run key to {out}", highlight=False)
 
 
 @app.command()

@@ -23,7 +23,7 @@ TIMING = (("deadline_misses", "misses"), ("rtt_us.p50", "RTT p50 [µs]"), ("rtt_
 def evaluate_log(path: Path, steady_window: float | None = None) -> tuple[dict, Log]:
     """The metrics of the run in `path` (plus "mcap", and "warning" when it is truncated)."""
     log = read_log(path)
-    result = evaluate(log.trace, steady_window) | {"mcap": str(path)}
+    result = evaluate(log.trace, steady_window, log.complete) | {"mcap": str(path)}
     if not log.complete:
         result["warning"] = log.warning
     return result, log
@@ -73,7 +73,8 @@ def command(
     steady_window: Annotated[Optional[float], typer.Option(
         help="steady-state window [s]; default: the scenario's steady_window")] = None,
 ) -> None:
-    """Compute a run's metrics from its MCAP alone. Exits 2 if any file is not a ctm log."""
+    """Compute a run's metrics and outcome from its MCAP alone. Exits 0 if every run's outcome is
+    ok, 3 if any is degraded, safe-state or aborted, 2 if any file is not a readable ctm log."""
     err = Console(stderr=True)
     results, failed = [], False
     for path in logs:
@@ -96,4 +97,9 @@ def command(
         labels = [Path(r["mcap"]).stem + (" (truncated)" if "warning" in r else "") for r in results]
         for table in metric_tables(results, labels):
             out.print(rich_table(*table))
-    raise typer.Exit(2 if failed else 0)
+    raise typer.Exit(2 if failed else exit_code(results))
+
+
+def exit_code(results: list[dict]) -> int:
+    """0 when every run's outcome is ok, else 3 (the README's table of exit codes)."""
+    return 0 if all(r.get("outcome") == "ok" for r in results) else 3

@@ -3,7 +3,8 @@
 The launcher picks a free port for the plant to listen on (the others connect to it), so runs
 started side by side neither share a port nor, with run ids in every key, see each other's
 messages. It shows a progress bar from the plant's `progress` lines once a run takes more than a
-second, stops every service if one fails (quoting its stderr), and evaluates the MCAP.
+second, stops every service if one fails (quoting its stderr) or when it is stopped itself (Ctrl-C,
+SIGTERM: the recorder then finalises the log), and evaluates the MCAP.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import os
 import re
 import secrets
+import signal
 import socket
 import subprocess
 import sys
@@ -28,7 +30,8 @@ from common.keys import check_run_id
 from common.metrics import evaluate
 from common.scenario import Scenario, to_json
 from common.setup import validate
-from ctm.log import read_log
+from ctm.log import LogError, read_log
+from ctm.runkey import write_key
 from services.gateway.drives import check as check_drive
 
 PEER_TIMEOUT_S = 30.0  # generous: three services import the stack at once on a small machine
@@ -39,6 +42,10 @@ TAIL_LINES = 15
 
 class LaunchError(RuntimeError):
     """A distributed run that failed; the text names the service and quotes its stderr."""
+
+
+class OutputError(LaunchError):
+    """An output directory that cannot take the log."""
 
 
 def new_run_id(scenario: Scenario) -> str:
@@ -53,10 +60,10 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def commands(spec: Path, run_id: str, mcap: Path, endpoint: str, peer_timeout: float,
+def commands(spec: Path, run_id: str, mcap: Path, endpoint: str, peer_timeout: float, key_file: Path,
              live: int | None = None, rt_priority: int | None = None) -> dict[str, list[str]]:
     serve = [sys.executable, "-m", "ctm.serve"]
-    shared = [str(spec), "--run", run_id, "--peer-timeout", f"{peer_timeout:g}"]
+    shared = [str(spec), "--run", run_id, "--peer-timeout", f"{peer_timeout:g}", "--key-file", str(key_file)]
     priority = [] if rt_priority is None else ["--rt-priority", str(rt_priority)]  # None: the services' default
     return {
         "plant": [*serve, "plant", *shared, "--listen", endpoint, "--progress", *priority],
@@ -129,44 +136,100 @@ def progress_bar(enabled: bool, run_id: str, steps: int) -> Iterator[Callable[[i
         bar.stop()
 
 
-def supervise(services: Services, show: Callable[[int], None], mcap: Path) -> None:
-    """Wait for every service to exit 0; at the first failure stop the rest and raise LaunchError."""
+def supervise(services: Services, show: Callable[[int], None]) -> list[str]:
+    """Wait for every service to exit; at the first failure stop the rest. Returns the services
+    that failed (none: all exited 0)."""
     while True:
         if failed := services.failed():
             services.stop()
-            report = "\n".join(f"  {name} exited with {services.procs[name].returncode}:\n{services.tail(name)}"
-                               for name in failed)
-            raise LaunchError(f"the distributed run failed (log, if any: {mcap}):\n{report}")
+            return failed
         if not services.running():
-            return
+            return []
         show(services.tick)
         time.sleep(POLL_S)
 
 
+def failure_report(services: Services, failed: list[str]) -> str:
+    return "\n".join(f"  {name} exited with {services.procs[name].returncode}:\n{services.tail(name)}"
+                     for name in failed)
+
+
+@contextmanager
+def signals_as_interrupt() -> Iterator[list[int]]:
+    """SIGTERM handled as Ctrl-C is, in the main thread: the launcher then stops its services and
+    finalises the run instead of dying alone. Yields the list that receives the signal's number."""
+    caught: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield caught
+        return
+
+    def interrupt(signum: int, _frame: object) -> None:
+        caught.append(signum)
+        raise KeyboardInterrupt
+
+    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield caught
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def check_output(out_dir: Path) -> None:
+    """`out_dir` exists (made if need be) and takes a file, or an OutputError that says why not."""
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=out_dir).close()
+    except OSError as err:
+        raise OutputError(f"--out {out_dir}: cannot write a log there ({err.strerror or err})") from None
+
+
 def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, run_id: str | None = None,
                     peer_timeout: float = PEER_TIMEOUT_S, endpoint: str | None = None,
-                    live: int | None = None, rt_priority: int | None = None) -> dict:
-    """Run `scenario` over Zenoh as three processes; its metrics, as `evaluate` gives them, plus `mcap`.
+                    live: int | None = None, rt_priority: int | None = None, key_file: Path | None = None) -> dict:
+    """Run `scenario` over Zenoh as three processes; its metrics and outcome, as `evaluate` gives
+    them, plus `mcap` (and `failed`, the services that did not exit 0, and `signal`, if a signal
+    stopped the run). A run that failed before its recorder wrote a log raises LaunchError.
 
     The plant listens on `endpoint` (default: a free loopback port), where others may join the run;
     with `live`, the recorder serves the run to Foxglove on that WebSocket port as it goes;
-    `rt_priority` sets the realtime plant's and controller's SCHED_FIFO priority (0: none)."""
+    `rt_priority` sets the realtime plant's and controller's SCHED_FIFO priority (0: none). The
+    services authenticate each other with the key in `key_file` (default: a new one, for this run only)."""
     validate(scenario)  # a bad scenario is one clear error here, not three services failing
     check_drive(scenario)
+    check_output(Path(out_dir))
     run_id = check_run_id(run_id or new_run_id(scenario))
     endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
     mcap = Path(out_dir) / f"{run_id}.mcap"
-    mcap.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="ctm-run-") as scratch:
         spec = Path(scratch) / "scenario.json"
         spec.write_bytes(to_json(scenario))
-        services = Services(commands(spec, run_id, mcap, endpoint, peer_timeout, live, rt_priority), Path(scratch))
-        try:
-            with progress_bar(progress, run_id, scenario.steps) as show:
-                supervise(services, show, mcap)
-        finally:
-            services.stop()
-    log = read_log(mcap)
+        if key_file is None:
+            key_file = Path(scratch) / "run.key"
+            write_key(key_file)
+        services = Services(commands(spec, run_id, mcap, endpoint, peer_timeout, key_file, live, rt_priority),
+                            Path(scratch))
+        with signals_as_interrupt() as caught:
+            try:
+                with progress_bar(progress, run_id, scenario.steps) as show:
+                    failed = supervise(services, show)
+            except KeyboardInterrupt:
+                failed = []
+            finally:
+                services.stop()
+        report = failure_report(services, failed)
+    if not mcap.is_file():
+        raise LaunchError(f"the distributed run failed before its recorder wrote a log:\n{report}")
+    try:
+        log = read_log(mcap)
+    except LogError as err:
+        raise LaunchError(f"the distributed run left no readable log ({err}):\n{report}") from None
     if log.warning:
-        Console(stderr=True).print(f"[yellow]warning:[/yellow] {log.warning}", highlight=False)
-    return {**evaluate(log.trace), "mcap": str(mcap)}
+        Console(stderr=True).print(f"[yellow]warning:[/yellow] {log.warning}", highlight=False, soft_wrap=True)
+    result = {**evaluate(log.trace, complete=log.complete), "mcap": str(mcap)}
+    if failed:
+        result["failed"] = {name: services.procs[name].returncode for name in failed}
+        result["failure"] = report
+    if caught:
+        result["signal"] = caught[0]
+    return result

@@ -71,11 +71,13 @@ class LogWriter:
         self.flush_every = flush_every
         self._since_flush = 0
 
-    def write(self, kind: str, message: msgspec.Struct, log_time_ns: int) -> bytes:
-        """Append one message; returns its JSON, for whoever else wants to show it (a live view)."""
+    def write(self, kind: str, message: msgspec.Struct, log_time_ns: int, publish_time_ns: int | None = None) -> bytes:
+        """Append one message (publish time: when it arrived; by default its log time); returns its
+        JSON, for whoever else wants to show it (a live view)."""
         data = self._encoder.encode(message)
         self._writer.add_message(self._channels[kind], log_time=log_time_ns, data=data,
-                                 publish_time=log_time_ns, sequence=self.counts[kind])
+                                 publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+                                 sequence=self.counts[kind])
         self.counts[kind] += 1
         self._since_flush += 1
         if self._since_flush >= self.flush_every:

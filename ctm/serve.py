@@ -17,8 +17,10 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+from common.auth import RunKeyError
 from common.keys import KeyExprError, check_run_id
 from common.scenario import Scenario, ScenarioError, from_json, load_scenario
+from ctm.runkey import read_key
 from ctm.scheduling import RT_PRIORITY, realtime_priority
 
 if TYPE_CHECKING:
@@ -35,6 +37,9 @@ ListenOpt = Annotated[Optional[list[str]], typer.Option("--listen", help="Zenoh 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="Zenoh JSON5 config (default: $ZENOH_CONFIG, "
                                                                       "else a loopback peer)")]
 TimeoutOpt = Annotated[float, typer.Option("--peer-timeout", help="seconds to wait for the run's other services")]
+KeyOpt = Annotated[Optional[Path], typer.Option(
+    "--key-file", envvar="CTM_KEY_FILE", help="the run's secret key: the same file for its plant, controller and "
+                                              "recorder (`ctm key --out FILE` makes one)")]
 DriveOpt = Annotated[Optional[str], typer.Option(
     "--drive", help="the drive behind the gateway: a name from `ctm drives`, or module:Class (sets plant.drive)")]
 PriorityOpt = Annotated[int, typer.Option("--rt-priority", min=0, max=99,
@@ -52,10 +57,17 @@ def scenario_of(source: str, sets: list[str] | None) -> Scenario:
     return load_scenario(source, sets or [])
 
 
-def _serve(service: str, body: Callable[[Scenario, zenoh.Config], None], source: str, sets: list[str] | None,
-           run: str, connect: list[str] | None, listen: list[str] | None, config: Path | None,
+def run_key(path: Path | None, run: str) -> bytes:
+    if path is None:
+        raise RunKeyError(f"no key for run {run}: give --key-file FILE (or set CTM_KEY_FILE); `ctm key --out FILE` "
+                          "makes one, and the same file goes to the run's plant, controller and recorder")
+    return read_key(path)
+
+
+def _serve(service: str, body: Callable[[Scenario, zenoh.Config, bytes], None], source: str, sets: list[str] | None,
+           run: str, connect: list[str] | None, listen: list[str] | None, config: Path | None, key_file: Path | None,
            priority: int = 0) -> None:
-    """Run `body` with the scenario and Zenoh config; every failure becomes a message and an exit code."""
+    """Run `body` with the scenario, Zenoh config and run key; every failure becomes a message and an exit code."""
     import zenoh  # here, not at the top: the rest of `ctm` should not pay for importing it
 
     from common.drive import DriveFault
@@ -65,13 +77,14 @@ def _serve(service: str, body: Callable[[Scenario, zenoh.Config], None], source:
     try:
         check_run_id(run)
         scenario = scenario_of(source, sets)
+        key = run_key(key_file, run)
         # Before the session opens: its threads inherit the scheduling.
         with realtime_priority(priority if scenario.clock.mode == "realtime" else 0) as refused:
             if refused:
                 err_console.print(f"{service}: SCHED_FIFO refused ({escape(refused)}): normal priority, expect more "
                                   "deadline misses on a busy machine", highlight=False)
-            body(scenario, zenoh_config(connect or (), listen or (), config))
-    except (ScenarioError, KeyExprError, zenoh.ZError) as err:
+            body(scenario, zenoh_config(connect or (), listen or (), config), key)
+    except (ScenarioError, KeyExprError, RunKeyError, zenoh.ZError) as err:
         code, message = 2, str(err)
     except (PeerError, DriveFault) as err:
         code, message = 1, str(err)
@@ -85,7 +98,7 @@ def _serve(service: str, body: Callable[[Scenario, zenoh.Config], None], source:
 
 @serve.command()
 def plant(scenario: ScenarioArg, run: RunOpt, set_: SetOpt = None, connect: ConnectOpt = None,
-          listen: ListenOpt = None, config: ConfigOpt = None, peer_timeout: TimeoutOpt = 10.0,
+          listen: ListenOpt = None, config: ConfigOpt = None, key_file: KeyOpt = None, peer_timeout: TimeoutOpt = 10.0,
           drive: DriveOpt = None,
           progress: Annotated[bool, typer.Option(help="print `progress <tick> <ticks>` lines on stdout")] = False,
           rt_priority: PriorityOpt = RT_PRIORITY) -> None:
@@ -94,33 +107,34 @@ def plant(scenario: ScenarioArg, run: RunOpt, set_: SetOpt = None, connect: Conn
     from services.gateway.service import main
 
     sets = [*(set_ or []), *([f"plant.drive={drive}"] if drive else [])]
-    _serve("plant", lambda s, c: main(s, c, run, peer_timeout, progress), scenario, sets, run, connect, listen, config,
-           rt_priority)
+    _serve("plant", lambda s, c, k: main(s, c, run, k, peer_timeout, progress), scenario, sets, run, connect, listen,
+           config, key_file, rt_priority)
 
 
 @serve.command()
 def controller(scenario: ScenarioArg, run: RunOpt, set_: SetOpt = None, connect: ConnectOpt = None,
-               listen: ListenOpt = None, config: ConfigOpt = None, peer_timeout: TimeoutOpt = 10.0,
-               rt_priority: PriorityOpt = RT_PRIORITY) -> None:
+               listen: ListenOpt = None, config: ConfigOpt = None, key_file: KeyOpt = None,
+               peer_timeout: TimeoutOpt = 10.0, rt_priority: PriorityOpt = RT_PRIORITY) -> None:
     """The controller: one Torque and one Telemetry per State."""
     from services.controller.service import main
 
-    _serve("controller", lambda s, c: main(s, c, run, peer_timeout), scenario, set_, run, connect, listen, config,
-           rt_priority)
+    _serve("controller", lambda s, c, k: main(s, c, run, k, peer_timeout), scenario, set_, run, connect, listen,
+           config, key_file, rt_priority)
 
 
 @serve.command()
 def recorder(scenario: ScenarioArg, run: RunOpt,
              out: Annotated[Path, typer.Option(help="the MCAP to write")],
              set_: SetOpt = None, connect: ConnectOpt = None,
-             listen: ListenOpt = None, config: ConfigOpt = None, peer_timeout: TimeoutOpt = 10.0,
+             listen: ListenOpt = None, config: ConfigOpt = None, key_file: KeyOpt = None,
+             peer_timeout: TimeoutOpt = 10.0,
              live: Annotated[Optional[int], typer.Option(help="serve the run to Foxglove on this WebSocket port")] = None,
              ) -> None:
     """The recorder: everything the run publishes into one MCAP (and, with --live, to Foxglove)."""
     from services.recorder.service import main
 
-    _serve("recorder", lambda s, c: main(s, c, run, out, peer_timeout, live), scenario, set_, run, connect, listen,
-           config)
+    _serve("recorder", lambda s, c, k: main(s, c, run, out, k, peer_timeout, live), scenario, set_, run, connect,
+           listen, config, key_file)
 
 
 if __name__ == "__main__":

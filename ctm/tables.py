@@ -29,6 +29,14 @@ def metrics_table(result: dict) -> Table:
     return table
 
 
+def outcome_line(result: dict) -> str:
+    """The run's outcome, and why when it is not ok."""
+    outcome = result.get("outcome", "?")
+    colour = {"ok": "green", "degraded": "yellow"}.get(outcome, "red")
+    reason = f": {escape(result['reason'])}" if result.get("reason") else ""
+    return f"outcome: [{colour}]{outcome}[/{colour}]{reason}"
+
+
 def timing_line(result: dict) -> str:
     rtt = result.get("rtt_us")
     line = f"deadline misses: {result.get('deadline_misses', 0)}"

@@ -7,9 +7,11 @@ two runs on one machine never fight over a port: the launcher gives the plant a 
 listen on, the others connect to it, and gossip through the plant completes the mesh (in peer
 mode a peer does not forward for others, so every pair needs its own link).
 
-Node: a service's session. Zenoh callbacks only push `(kind, payload, receive time)` into one
-queue; the service's own loop takes them out and does every put, so no Zenoh call ever runs
-inside a callback. Liveliness tokens of the run's services arrive in the same queue and keep
+Node: a service's session. Zenoh callbacks only push `(kind, payload, receive time, authentic)`
+into one queue; the service's own loop takes them out and does every put, so no Zenoh call ever
+runs inside a callback. With the run's key (common/auth.py) every message the node publishes
+carries its authenticator as the Zenoh attachment, and every message it receives is marked
+authentic or not. Liveliness tokens of the run's services arrive in the same queue and keep
 `peers` up to date; a peer with another schema hash, a required peer that goes away, or SIGTERM
 ends the service's loop with an exception that carries the message to print.
 """
@@ -31,6 +33,7 @@ from typing import Callable, Iterator, Mapping, Sequence
 import msgspec
 import zenoh
 
+from common.auth import authentic, tag
 from common.keys import data_keys, parse_token, token_key, tokens_of_run
 from common.messages import CODECS, SCHEMA_HASH, Event
 
@@ -88,14 +91,25 @@ def publisher_options(kind: str, mode: str) -> dict:
     return {"congestion_control": zenoh.CongestionControl.DROP}
 
 
-Received = tuple[str, bytes, int]  # (message kind, payload, perf_counter_ns at receipt)
+Received = tuple[str, bytes, int, bool]  # (message kind, payload, perf_counter_ns at receipt, authentic)
+
+
+class Signed:
+    """A publisher whose every payload carries its authenticator (none without a key)."""
+
+    def __init__(self, publisher: zenoh.Publisher, key: bytes | None) -> None:
+        self.publisher, self.key = publisher, key
+
+    def put(self, payload: bytes) -> None:
+        self.publisher.put(payload, attachment=None if self.key is None else tag(self.key, payload))
 
 
 class Node:
     """One service of one run on its Zenoh session (see the module's docstring)."""
 
-    def __init__(self, session: zenoh.Session, service: str, run: str, mode: str) -> None:
+    def __init__(self, session: zenoh.Session, service: str, run: str, mode: str, key: bytes | None) -> None:
         self.session = session
+        self.key = key  # None: nothing signed, everything taken as authentic (tests, tools)
         self.service = service
         self.run = run
         self.mode = mode
@@ -113,8 +127,10 @@ class Node:
     # Callbacks: no Zenoh calls here, only the queue.
     def _on_sample(self, sample: zenoh.Sample) -> None:
         received = time.perf_counter_ns()
-        key = str(sample.key_expr)
-        self.inbox.put((self._kind_of.get(key, key), sample.payload.to_bytes(), received))
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        attachment = None if sample.attachment is None else sample.attachment.to_bytes()
+        ok = self.key is None or authentic(self.key, payload, attachment)
+        self.inbox.put((self._kind_of.get(key, key), payload, received, ok))
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         self.inbox.put((ALIVE, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
@@ -130,8 +146,8 @@ class Node:
         self._declared.append(self.session.declare_queryable(
             key_expr, lambda query: self.inbox.put((QUERY, query, key_expr))))
 
-    def publisher(self, kind: str) -> zenoh.Publisher:
-        return self.session.declare_publisher(self.keys[kind], **publisher_options(kind, self.mode))
+    def publisher(self, kind: str) -> Signed:
+        return Signed(self.session.declare_publisher(self.keys[kind], **publisher_options(kind, self.mode)), self.key)
 
     def announce(self) -> None:
         """Declare this service alive, once its subscribers exist."""
@@ -152,7 +168,15 @@ class Node:
             return
         self.peers.discard(service)
         if service in self.required:
-            raise PeerError(f"the {service} of run {self.run} went away")
+            raise PeerError(self._departure(service))
+
+    def _departure(self, service: str) -> str:
+        """Why a required peer is gone: it left, or this node lost every link (then it is the link)."""
+        info = self.session.info
+        if not list(info.routers_zid()) and not list(info.peers_zid()):
+            return (f"lost every Zenoh link, so the {service} of run {self.run} is out of reach: the router or "
+                    "the network is gone, not (only) the peer")
+        return f"the {service} of run {self.run} went away"
 
     def _take(self, deadline: float | None) -> Received | None:
         """The next data message before `deadline` (monotonic s; None: no limit), or None: either
@@ -233,11 +257,11 @@ def non_finite_field(message: msgspec.Struct) -> str:
 
 
 @contextmanager
-def open_node(service: str, run: str, mode: str, config: zenoh.Config) -> Iterator[Node]:
+def open_node(service: str, run: str, mode: str, config: zenoh.Config, key: bytes | None = None) -> Iterator[Node]:
     """A Node whose session is closed on the way out, with SIGTERM/SIGINT turned into `Stopped`."""
     gc.freeze()  # what the service built so far lives all run long: keep it out of the collector's sweeps
     with zenoh.open(config) as session:
-        node = Node(session, service, run, mode)
+        node = Node(session, service, run, mode, key)
 
         def stop(_signum: int, _frame: object) -> None:
             node.stopping = True

@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.messages import Event
+from common.messages import CODECS, Event
 from common.scenario import load_scenario
 from ctm.log import LogWriter, read_log
+from ctm.runkey import write_key
 from services.gateway.drives import DriveError, check, drive_class, listing
 from services.recorder.service import Recording
 
@@ -59,13 +60,11 @@ def test_the_docs_example_drive_runs_a_realtime_run_as_written(tmp_path: Path) -
 def test_a_recorder_finishes_a_run_without_truth_once_its_announced_channels_are_in(tmp_path: Path) -> None:
     writer = LogWriter(tmp_path / "r.mcap", load_scenario("paper-2link"), "r")
     recording = Recording(writer, None)
-    recording.write(("event", b"", 0))  # undecodable: logged as the recorder's rejection, not fatal
-    start = Event(t=0.0, source="plant", kind="start", channels=["state", "torque", "telemetry"])
+    recording.write(("event", b"", 0, True))  # undecodable: logged as the recorder's rejection, not fatal
+    start = Event(t=0.0, source="plant", kind="start", wall_ns=1, channels=["state", "torque", "telemetry"])
     end = Event(t=0.0, source="plant", kind="end", seq=0)
-    from common.messages import CODECS
-
-    recording.write(("event", CODECS["event"].encode(start), 0))
-    recording.write(("event", CODECS["event"].encode(end), 0))
+    recording.write(("event", CODECS["event"].encode(start), 0, True))
+    recording.write(("event", CODECS["event"].encode(end), 0, True))
     assert recording.finished() and recording.time_left() > 1.0  # done at once, not after the grace time
     writer.close()
 
@@ -108,9 +107,10 @@ def test_what_a_drive_cannot_do_is_refused_naming_the_drive_and_the_method(tmp_p
     assert drive_class("toy_drives:StillArm").owns_clock is False
 
 
-def test_a_plant_whose_drive_has_other_joints_refuses_before_tick_0() -> None:
+def test_a_plant_whose_drive_has_other_joints_refuses_before_tick_0(tmp_path: Path) -> None:
+    write_key(tmp_path / "run.key")
     out = ctm("serve", "plant", "paper-2link", "--run", "three", "--set", "clock.mode=realtime",
-              "--drive", "toy_drives:ThreeJoints", "--peer-timeout", "1")
+              "--drive", "toy_drives:ThreeJoints", "--peer-timeout", "1", "--key-file", str(tmp_path / "run.key"))
     assert out.returncode == 2
     assert "drive toy_drives:ThreeJoints has 3 joints and 3 torque limits; the scenario's robot two-link has 2" in out.stderr
 

@@ -20,9 +20,10 @@ from typing import Iterator
 import numpy as np
 import pytest
 
-from ctm.inproc import run_inproc
 from common.scenario import load_scenario, to_json
+from ctm.inproc import run_inproc
 from ctm.log import read_log
+from test_services import write_key_file
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
@@ -81,7 +82,8 @@ def spread_run(tmp_path: Path, scenario, run: str, link_rate: str | None = None)
         router_at = f"tcp/{a.address}:7447"
         router = a.run(sys.executable, str(DEPLOY / "router.py"), "--listen", router_at, stdout=subprocess.DEVNULL)
         serve = [sys.executable, "-m", "ctm.serve"]
-        common = [str(spec), "--run", run, "--connect", router_at, "--peer-timeout", "30"]
+        common = [str(spec), "--run", run, "--connect", router_at, "--peer-timeout", "30",
+                  "--key-file", str(write_key_file(tmp_path))]
         try:
             procs = {
                 "plant": a.run(*serve, "plant", *common, "--config", str(DEPLOY / "plant.json5"),

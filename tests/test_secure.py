@@ -21,6 +21,7 @@ from common.messages import CODECS, Event, Torque
 from common.scenario import load_scenario, to_json
 from ctm.launch import Services, free_port
 from ctm.log import read_log
+from test_services import write_key_file
 from ctm.transport import zenoh_config
 
 SECURE = Path(__file__).resolve().parent.parent / "deploy" / "secure"
@@ -97,7 +98,7 @@ def states_heard(session: zenoh.Session, seconds: float) -> int:
 def service_commands(root: Path, spec: Path, mcap: Path) -> dict[str, list[str]]:
     serve = [sys.executable, "-m", "ctm.serve"]
     return {name: [*serve, name, str(spec), "--run", RUN, "--config", str(root / f"{name}.json5"),
-                   "--peer-timeout", "30", *extra]
+                   "--peer-timeout", "30", "--key-file", str(write_key_file(root)), *extra]
             for name, extra in (("plant", ["--progress"]), ("controller", []), ("recorder", ["--out", str(mcap)]))}
 
 
@@ -154,12 +155,15 @@ def test_only_the_holders_of_the_right_certificates_can_connect_drive_listen_or_
     # router kept 9131 and 9371 of 15000 States, idle nearly all.
     assert log.complete and log.counts["state"] > 0.25 * scenario.steps
     assert any(e["kind"] == "end" and e["source"] == "plant" for e in log.events)
-    rejected = " ".join(e["detail"] for e in log.events if e["kind"] == "rejected")
-    # A stolen controller key gets its Torques to the plant (and rejected there, being ahead of time):
-    # the forgery is possible in principle, so its absence below is the ACL's doing.
-    assert f"Torque {FORGED['controller']} ahead" in rejected
-    assert f"Torque {FORGED['recorder']}" not in rejected and f"Torque {FORGED['intruder']}" not in rejected
-    assert any(e["kind"] == "note" for e in log.events)  # the recorder's session was connected all along
+    # A stolen controller certificate gets its three Torques through the router to the plant, where,
+    # without the run's key, they are counted as forged and never applied: the router's ACL let
+    # them by, so the absence of the other two sessions' is the ACL's doing.
+    end = next(e for e in log.events if e["kind"] == "end" and e["source"] == "plant")
+    assert end["counts"]["forged"] == 3 and not any(e["kind"] == "rejected" for e in log.events)
+    # The recorder's certificate may put events: the session was connected all along, and the
+    # recorder, not given the run's key with it, logged its note as forged rather than as the run's.
+    forged = [e["detail"] for e in log.events if e["kind"] == "forged" and e["source"] == "recorder"]
+    assert any("on event" in detail for detail in forged) and not any(e["kind"] == "note" for e in log.events)
     assert heard["recorder"] > 100 and heard["intruder"] == 0
     assert operator.returncode == 1 and "not in the safe state" in operator_err  # it reached the plant
     assert recorder_arms.returncode == 1 and "no plant of this run answered" in recorder_err

@@ -32,6 +32,7 @@ from common.scenario import ScenarioError, from_json, load_scenario, to_json
 from common.setup import gateway_of
 from ctm.launch import LaunchError, Services, commands, free_port, run_distributed
 from ctm.log import read_log
+from ctm.runkey import read_key, write_key
 from ctm.transport import open_node, zenoh_config
 from test_transport import state
 
@@ -85,11 +86,13 @@ def test_realtime_run_reports_round_trips_and_misses(tmp_path: Path) -> None:
 
 def test_malformed_messages_are_counted_and_reported_not_fatal(tmp_path: Path) -> None:
     scenario = load_scenario("paper-2link", ["duration=3"])
-    endpoint, run = f"tcp/127.0.0.1:{free_port()}", f"malformed-{time.time_ns()}"
+    endpoint, run, key_file = f"tcp/127.0.0.1:{free_port()}", f"malformed-{time.time_ns()}", write_key_file(tmp_path)
     with ThreadPoolExecutor(1) as pool:
-        future = pool.submit(run_distributed, scenario, tmp_path, progress=False, run_id=run, endpoint=endpoint)
-        # Join the run as an outsider and feed the plant and the controller malformed messages.
-        with open_node("injector", run, "lockstep", zenoh_config(connect=[endpoint], env={})) as node:
+        future = pool.submit(run_distributed, scenario, tmp_path, progress=False, run_id=run, endpoint=endpoint,
+                             key_file=key_file)
+        # Join the run with its key (a buggy controller, say) and feed the plant and the controller
+        # malformed messages.
+        with open_node("injector", run, "lockstep", zenoh_config(connect=[endpoint], env={}), read_key(key_file)) as node:
             node.wait_for(["plant", "controller", "recorder"], 60.0)  # the recorder logs the rejections
             # An outsider (a controller written without ctm, say) gets the run's scenario from the plant.
             (reply,) = node.session.get(scenario_key(run), timeout=10.0)
@@ -111,10 +114,17 @@ def test_malformed_messages_are_counted_and_reported_not_fatal(tmp_path: Path) -
     assert end["counts"]["rejected"] == 2
 
 
-def test_service_without_peers_exits_with_a_clear_message() -> None:
+def write_key_file(folder: Path) -> Path:
+    """A run key for services started by hand, as `ctm key` makes one."""
+    write_key(folder / "run.key")
+    return folder / "run.key"
+
+
+def test_service_without_peers_exits_with_a_clear_message(tmp_path: Path) -> None:
     started = time.monotonic()
     out = subprocess.run([sys.executable, "-m", "ctm.cli", "serve", "controller", "paper-2link", "--run", "lonely",
-                          "--peer-timeout", "1", "--connect", f"tcp/127.0.0.1:{free_port()}"],
+                          "--peer-timeout", "1", "--connect", f"tcp/127.0.0.1:{free_port()}",
+                          "--key-file", str(write_key_file(tmp_path))],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 1
     assert "no plant for run lonely within 1 s" in out.stderr
@@ -145,7 +155,7 @@ def started_run(tmp_path: Path, run: str, scenario, until_tick: int,
         spec = Path(scratch) / "scenario.json"
         spec.write_bytes(to_json(scenario))
         endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
-        services = Services(commands(spec, run, mcap, endpoint, 30.0), Path(scratch))
+        services = Services(commands(spec, run, mcap, endpoint, 30.0, write_key_file(Path(scratch))), Path(scratch))
         try:
             deadline = time.monotonic() + 60
             while services.tick < until_tick and time.monotonic() < deadline and not services.failed():
@@ -223,11 +233,11 @@ def test_services_run_as_clients_of_a_router_with_the_deploy_configs(tmp_path: P
     router = subprocess.Popen([sys.executable, str(deploy / "router.py"), "--listen", endpoint],
                               stdout=subprocess.DEVNULL)
     mcap = tmp_path / "routed.mcap"
-    extra = {"recorder": ["--out", str(mcap)]}
+    extra, key_file = {"recorder": ["--out", str(mcap)]}, write_key_file(tmp_path)
     try:
         clients = {name: subprocess.Popen([sys.executable, "-m", "ctm.serve", name, "paper-2link", "--run", "routed",
                                            "--set", "duration=0.5", "--config", str(deploy / f"{name}.json5"),
-                                           "--connect", endpoint, *extra.get(name, [])],
+                                           "--connect", endpoint, "--key-file", str(key_file), *extra.get(name, [])],
                                           stderr=subprocess.PIPE, text=True)
                    for name in ("plant", "controller", "recorder")}
         for name, proc in clients.items():
@@ -337,11 +347,12 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state_and_the_controlle
 
 
 @pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"), reason="needs root and setpriv")
-def test_a_service_refused_a_realtime_priority_says_so_and_carries_on() -> None:
+def test_a_service_refused_a_realtime_priority_says_so_and_carries_on(tmp_path: Path) -> None:
     """Without CAP_SYS_NICE (dropped from the bounding set) SCHED_FIFO is refused: a notice, then
     the service's ordinary work (here: waiting for a plant that never comes)."""
     out = subprocess.run(["setpriv", "--bounding-set=-sys_nice", sys.executable, "-m", "ctm.serve", "controller",
                           "paper-2link", "--set", "clock.mode=realtime", "--run", "humble", "--peer-timeout", "1",
-                          "--connect", f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60)
+                          "--connect", f"tcp/127.0.0.1:{free_port()}", "--key-file", str(write_key_file(tmp_path))],
+                         capture_output=True, text=True, timeout=60)
     assert "controller: SCHED_FIFO refused (Operation not permitted)" in out.stderr
     assert out.returncode == 1 and "no plant for run humble within 1 s" in out.stderr

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from common.auth import new_key
 from common.keys import (KeyExprError, check_run_id, data_key, data_keys, parse_token, run_wildcard, token_key,
                          tokens_of_run)
 from common.messages import CODECS, SCHEMA_HASH, State, Torque
@@ -91,17 +92,20 @@ def test_non_finite_fields_are_named() -> None:
     assert non_finite_field(state(1, [0.0])) == ""
 
 
-def pair(stack: ExitStack, run: str, peer: str = "controller") -> tuple:
-    """A plant-side node of `run` and one of `peer` (the controller), linked on a free loopback port."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    plant = stack.enter_context(open_node("plant", run, "lockstep", zenoh_config(listen=[endpoint], env={})))
-    other = stack.enter_context(open_node(peer, run, "lockstep", zenoh_config(connect=[endpoint], env={})))
+def pair(stack: ExitStack, run: str, peer: str = "controller", key: bytes | None | str = "same") -> tuple:
+    """A plant-side node of `run` and one of `peer` (the controller), linked on a free loopback port,
+    with one run key between them (`key` for the peer: another key, or None for none)."""
+    endpoint, run_key = f"tcp/127.0.0.1:{free_port()}", new_key()
+    plant = stack.enter_context(open_node("plant", run, "lockstep", zenoh_config(listen=[endpoint], env={}), run_key))
+    other = stack.enter_context(open_node(peer, run, "lockstep", zenoh_config(connect=[endpoint], env={}),
+                                          run_key if key == "same" else key))
     return plant, other, endpoint
 
 
-def test_nodes_find_each_other_and_carry_messages() -> None:
+def carried(peer_key: bytes | None | str) -> tuple[str, bytes, int, bool]:
+    """What a plant's node makes of a Torque sent by a controller's node holding `peer_key`."""
     with ExitStack() as stack:
-        plant, controller, _ = pair(stack, "t-carry")
+        plant, controller, _ = pair(stack, "t-carry", key=peer_key)
         plant.subscribe(plant.keys["torque"])
         plant.announce()
         torques = controller.publisher("torque")
@@ -109,9 +113,19 @@ def test_nodes_find_each_other_and_carry_messages() -> None:
         plant.wait_for(["controller"], 5.0)
         controller.wait_for(["plant"], 5.0)
         torques.put(CODECS["torque"].encode(Torque(seq=7, t=0.007, tau=[0.5])))
-        kind, payload, received = plant.next(5.0)
-        assert kind == "torque" and CODECS["torque"].decode(payload).tau == [0.5]
-        assert received <= time.perf_counter_ns()
+        return plant.next(5.0)
+
+
+def test_nodes_find_each_other_and_carry_authenticated_messages() -> None:
+    kind, payload, received, authentic = carried("same")
+    assert kind == "torque" and CODECS["torque"].decode(payload).tau == [0.5] and authentic
+    assert received <= time.perf_counter_ns()
+
+
+@pytest.mark.parametrize("peer_key", [None, b"\x01" * 32], ids=["no key", "another key"])
+def test_a_message_without_the_runs_authenticator_is_marked_as_such(peer_key: bytes | None) -> None:
+    kind, payload, _, authentic = carried(peer_key)
+    assert kind == "torque" and CODECS["torque"].decode(payload).tau == [0.5] and not authentic
 
 
 def test_missing_peer_is_named_after_the_timeout() -> None:

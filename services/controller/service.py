@@ -38,14 +38,14 @@ def run_over(payload: bytes) -> bool:
     return event is not None and event.source == "plant" and event.kind in ("end", "aborted")
 
 
-def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float = 10.0) -> None:
+def main(scenario: Scenario, config: zenoh.Config, run: str, key: bytes, peer_timeout: float = 10.0) -> None:
     """Serve one run as its controller, until it has answered the run's last State or the plant
     has ended the run (a realtime link may have dropped the last States)."""
     controller = ControllerSide(scenario)
     dof = controller.law.robot.dof
     last = scenario.steps - 1
     encode_torque, encode_telemetry = CODECS["torque"].encode, CODECS["telemetry"].encode
-    with open_node("controller", run, scenario.clock.mode, config) as node:
+    with open_node("controller", run, scenario.clock.mode, config, key) as node:
         node.subscribe(node.keys["state"])
         node.subscribe(node.keys["event"])
         torques, telemetry = node.publisher("torque"), node.publisher("telemetry")
@@ -53,8 +53,14 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float
         node.wait_for(("plant",), peer_timeout)
         node.required = frozenset({"plant"})
         over_by = None  # once the plant has ended the run: how long its last States may still come
+        forged = 0
         while (item := node.next(None if over_by is None else max(0.0, over_by - time.monotonic()))) is not None:
-            kind, payload, _ = item
+            kind, payload, _, authentic = item
+            if not authentic:  # not from the run's plant: a State never steered, an Event never ended the run
+                forged += 1
+                if forged == 1:
+                    node.event(0.0, "forged", f"a message on {kind} without the run's authenticator: ignored (any more too)")
+                continue
             if kind == "event":
                 if over_by is None and run_over(payload):
                     over_by = time.monotonic() + END_GRACE_S

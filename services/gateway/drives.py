@@ -47,8 +47,8 @@ def drive_class(name: str) -> type:
         sys.path.insert(0, os.getcwd())  # `module:Class` names a module where the command runs, as `python -m` finds it
     try:
         cls = getattr(importlib.import_module(module_name), class_name)
-    except (ImportError, AttributeError) as err:
-        raise DriveError(f"plant.drive: cannot load drive {name!r} ({target}): {err}") from None
+    except Exception as err:  # a user's module may raise anything while it loads, a SyntaxError too
+        raise DriveError(f"plant.drive: cannot load drive {name!r} ({target}): {type(err).__name__}: {err}") from None
     if not isinstance(cls, type):
         raise DriveError(f"plant.drive: {target} is not a class")
     if missing := missing_members(cls):

@@ -19,6 +19,7 @@ drive, the method and the error, asks the drive once more to hold, closes it and
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
@@ -112,7 +113,12 @@ class Progress:
     def __call__(self, k: int) -> None:
         now = time.monotonic()
         if now >= self.due:
-            print(f"progress {k} {self.steps}", flush=True)
+            try:
+                print(f"progress {k} {self.steps}", flush=True)
+            except OSError:  # whoever read the lines is gone: the run goes on without them
+                sys.stdout = open(os.devnull, "w")
+                self.due = float("inf")
+                return
             self.due = now + PROGRESS_S
 
 
@@ -133,6 +139,9 @@ def torque_for(node: Node, plant: PlantSide, out: Outputs, seq: int, timeout: fl
         item = node.next(timeout)
         if item is None:
             raise PeerError(f"no Torque {seq} from the controller of run {node.run} within {timeout:g} s")
+        if not item[3]:
+            out.events(plant.t, seq, plant.gateway.forged(f"a Torque while Torque {seq} was awaited"))
+            continue
         torque, why = decode("torque", item[1])
         if torque is not None and torque.seq != seq:
             why = f"Torque {torque.seq} while Torque {seq} was awaited"
@@ -159,6 +168,9 @@ def due_torque(node: Node, plant: PlantSide, out: Outputs, due: int) -> tuple[To
     arrival time, and how many Torques came too late to be used."""
     chosen, received, late = None, 0, 0
     while (item := node.next(0)) is not None:
+        if not item[3]:  # not from the run's controller: neither applied nor allowed to displace its Torque
+            out.events(plant.t, plant.k, plant.gateway.forged(f"a Torque at tick {plant.k}"))
+            continue
         torque, why = decode("torque", item[1])
         if torque is None:
             out.events(plant.t, plant.k, [plant.gateway.reject(why)])
@@ -225,7 +237,7 @@ def serve(node: Node, plant: PlantSide, out: Outputs, progress: Progress, peer_t
     leave_after_the_recorder(node)
 
 
-def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float = 10.0,
+def main(scenario: Scenario, config: zenoh.Config, run: str, key: bytes, peer_timeout: float = 10.0,
          progress: bool = False) -> None:
     """Serve one run as its plant, with the scenario's drive. `peer_timeout` bounds the wait for the
     controller and the recorder at the start and, in lockstep, for each Torque."""
@@ -233,7 +245,7 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float
     drive = Supervised(open_drive(scenario, nominal.dof), scenario.plant.drive)
     plant = PlantSide(scenario, drive, nominal)
     try:
-        with open_node("plant", run, scenario.clock.mode, config) as node:
+        with open_node("plant", run, scenario.clock.mode, config, key) as node:
             node.subscribe(node.keys["torque"])
             out = Outputs(node)
             node.answer(rearm_key(run), lambda query: rearm(query, plant, out))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections import Counter
 from pathlib import Path
 
 import msgspec
@@ -41,26 +42,77 @@ def loggable(kind: str, payload: bytes) -> tuple[str, msgspec.Struct]:
 
 
 class Recording:
-    """Writes arrivals to the log (and the live view); knows when the run is over and complete."""
+    """Writes arrivals to the log (and the live view); knows when the run is over and complete.
+
+    Log time is the run's own time: the wall-clock time of tick 0 (the plant's start Event) plus
+    each message's `t`, so that every message of a tick shares one time and the viewer's timeline
+    spans the run; publish time is when the message arrived. What arrives before the start Event
+    waits for it."""
 
     def __init__(self, writer: LogWriter, live: LiveView | None) -> None:
         self.writer, self.live = writer, live
-        self.to_wall = time.time_ns() - time.perf_counter_ns()  # MCAP log times are wall clock, arrivals monotonic
+        self.to_wall = time.time_ns() - time.perf_counter_ns()  # arrivals are stamped on the monotonic clock
+        self.tick0: int | None = None  # wall-clock ns of tick 0, from the plant's start Event
+        self.waiting: list[tuple[str, msgspec.Struct, int]] = []  # (kind, message, arrival) before it
         self.closing: Event | None = None  # the plant's end or aborted Event
         self.finish_by = float("inf")  # GRACE_S after it
         self.channels = TICK_KINDS  # what the plant's start Event announces (a drive without truth has none)
+        self.forged: Counter[str] = Counter()
 
     def write(self, item: Received) -> None:
-        kind, message = loggable(item[0], item[1])
-        log_time = item[2] + self.to_wall
-        data = self.writer.write(kind, message, log_time)
+        kind, payload, received, authentic = item
+        if not authentic:
+            self._forged(kind, received)
+            return
+        kind, message = loggable(kind, payload)
+        if kind == "event" and message.source == "plant":
+            self._plant_event(message)
+        if self.tick0 is None:
+            self.waiting.append((kind, message, received))
+            return
+        self._log(kind, message, received)
+        if self.waiting:
+            for waiting in self.waiting:
+                self._log(*waiting)
+            self.waiting.clear()
+
+    def _plant_event(self, event: Event) -> None:
+        if event.kind == "start":
+            self.tick0 = event.wall_ns or None
+            self.channels = tuple(event.channels) or TICK_KINDS
+        elif event.kind in ("end", "aborted"):
+            self.closing, self.finish_by = event, time.monotonic() + GRACE_S
+
+    def _forged(self, kind: str, received: int) -> None:
+        """A message without the run's authenticator: not logged as the run's, counted, said once."""
+        self.forged[kind] += 1
+        if self.forged[kind] == 1:
+            self.write_own(Event(t=0.0, source="recorder", kind="forged", detail=f"a message on {kind} without "
+                                 "the run's authenticator: not logged (any more are counted)"), received)
+
+    def write_own(self, event: Event, received: int | None = None) -> None:
+        """An Event of the recorder's own, logged at its arrival (default: now)."""
+        self._log("event", event, time.perf_counter_ns() if received is None else received)
+
+    def _log(self, kind: str, message: msgspec.Struct, received: int) -> None:
+        arrival = received + self.to_wall
+        own = kind == "event" and message.source == "recorder"
+        log_time = arrival if self.tick0 is None or own else self.tick0 + round(message.t * 1e9)
+        data = self.writer.write(kind, message, log_time, arrival)
         if self.live is not None:
             self.live.log(kind, data, log_time)
-        if kind == "event" and message.source == "plant":
-            if message.kind == "start" and message.channels:
-                self.channels = tuple(message.channels)
-            elif message.kind in ("end", "aborted"):
-                self.closing, self.finish_by = message, time.monotonic() + GRACE_S
+
+    def close(self) -> None:
+        """Log what still waits for a start Event that never came (at its arrival time), and the
+        count of forged messages."""
+        self.tick0 = None
+        for waiting in self.waiting:
+            self._log(*waiting)
+        self.waiting.clear()
+        if self.forged:
+            counted = ", ".join(f"{n} {kind}" for kind, n in sorted(self.forged.items()))
+            self.write_own(Event(t=0.0, source="recorder", kind="forged",
+                                 detail=f"not logged, without the run's authenticator: {counted}"))
 
     def time_left(self) -> float | None:
         """How long to wait for the next message: without a closing Event, as long as it takes."""
@@ -85,20 +137,25 @@ def record(node: Node, writer: LogWriter, live: LiveView | None = None) -> Event
             recording.write(item)
             if recording.closing is not None:
                 node.required = frozenset()  # the plant may leave now
-    except (Stopped, PeerError):  # a signal, or the plant gone: what had arrived is still the run's
+    except (Stopped, PeerError) as err:  # a signal, or the plant gone: what had arrived is still the run's
         for item in node.received():
             recording.write(item)
+        if recording.closing is None:  # say in the log why it ends here
+            why = str(err) or "stopped by a signal"
+            recording.write_own(Event(t=0.0, source="recorder", kind="aborted", detail=why))
         raise
+    finally:
+        recording.close()
     return recording.closing
 
 
-def main(scenario: Scenario, config: zenoh.Config, run: str, out: Path, peer_timeout: float = 10.0,
+def main(scenario: Scenario, config: zenoh.Config, run: str, out: Path, key: bytes, peer_timeout: float = 10.0,
          live_port: int | None = None) -> None:
     """Record one run into `out` (an .mcap path); with `live_port`, serve it to Foxglove as it goes."""
     os.nice(NICENESS)
     live = None if live_port is None else LiveView(live_port)
     try:
-        with open_node("recorder", run, scenario.clock.mode, config) as node:
+        with open_node("recorder", run, scenario.clock.mode, config, key) as node:
             node.subscribe(run_wildcard(run))
             node.wait_for(("plant", "controller"), peer_timeout)
             node.required = frozenset({"plant"})

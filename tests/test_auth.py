@@ -1,0 +1,72 @@
+"""Torques only from the run's controller: authenticators per message, and a forger in a realtime run."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.auth import RunKeyError, authentic, new_key, parse_key, tag
+from common.scenario import load_scenario
+from ctm.launch import free_port, run_distributed
+from ctm.log import read_log
+from ctm.runkey import read_key, write_key
+
+RUN = "forged"
+TESTS = Path(__file__).resolve().parent
+
+
+def test_a_tag_is_the_payloads_under_the_key_only() -> None:
+    key, payload = new_key(), b"\x82\xa3seq\x07"
+    assert authentic(key, payload, tag(key, payload))
+    assert not authentic(key, payload + b"!", tag(key, payload))
+    assert not authentic(new_key(), payload, tag(key, payload))
+    assert not authentic(key, payload, None) and not authentic(key, payload, b"")
+
+
+def test_key_files_round_trip_and_bad_ones_are_named(tmp_path: Path) -> None:
+    key = write_key(tmp_path / "run.key")
+    assert read_key(tmp_path / "run.key") == key and (tmp_path / "run.key").stat().st_mode & 0o077 == 0
+    with pytest.raises(RunKeyError, match="f.key: not a ctm run key"):
+        parse_key("zz", "f.key")
+    with pytest.raises(RunKeyError, match="a ctm run key has 32 bytes, this one 2"):
+        parse_key("abcd", "f.key")
+    with pytest.raises(RunKeyError, match="No such file"):
+        read_key(tmp_path / "missing.key")
+
+
+def realtime_run(tmp_path: Path, forger: bool) -> tuple[dict, int]:
+    """A 4 s realtime paper-2link, with a forger process on its network or without; its metrics and
+    how many Torques the forger sent."""
+    scenario = load_scenario("paper-2link", ["duration=4", "clock.mode=realtime"])
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    attack = subprocess.Popen([sys.executable, str(TESTS / "forger.py"), endpoint, RUN], stdout=subprocess.PIPE,
+                              text=True) if forger else None
+    try:
+        result = run_distributed(scenario, tmp_path, progress=False, run_id=RUN, endpoint=endpoint)
+    finally:
+        if attack is not None:
+            attack.terminate()
+    return result, 0 if attack is None else int(attack.communicate(timeout=30)[0])
+
+
+def test_a_forger_answering_every_state_at_1_khz_is_counted_and_never_applied(tmp_path: Path) -> None:
+    clean, _ = realtime_run(tmp_path / "clean", forger=False)
+    attacked, sent = realtime_run(tmp_path / "attacked", forger=True)
+    assert sent > 1000, "the forger answered States for at least a second of the run"
+    # The arm follows the controller as it does unattacked (50 N·m applied would throw it far off).
+    assert np.max(attacked["rms_tracking_error"]) <= 1.2 * np.max(clean["rms_tracking_error"])
+    log = read_log(Path(attacked["mcap"]))
+    assert log.complete and log.trace.ticks > 0.9 * log.trace.scenario.steps  # the forged end Event ended nothing
+    end = next(e for e in log.events if e["kind"] == "end" and e["source"] == "plant")
+    assert end["detail"] != "forged" and end["seq"] == log.trace.scenario.steps
+    # The forgeries the plant saw are counted (a loaded machine's links drop many on the way: 1369
+    # of 4000 arrived once); none was applied.
+    assert 0 < end["counts"]["forged"] <= sent
+    assert np.all(np.abs(log.trace.tau_applied) < 50.0)
+    recorder = " ".join(e["detail"] for e in log.events if e["source"] == "recorder" and e["kind"] == "forged")
+    assert "torque" in recorder and "event" in recorder  # the log tells them from the run's own
+    assert max(np.abs(log.trace.tau).max(axis=0)) < 50.0  # /torque holds the controller's only

@@ -1,0 +1,162 @@
+"""Damaged logs: one line per problem (exit 2), and what is still readable is read.
+
+Real logs, damaged for real: bytes flipped in a compressed chunk and in a chunk's CRC, messages
+that are not JSON or not their schema, files cut short."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import msgspec
+import pytest
+from mcap.reader import make_reader
+from mcap.records import ChunkIndex
+
+from common.messages import MESSAGES
+from common.scenario import load_scenario
+from ctm.campaign import record_inproc
+from ctm.log import LogWriter, read_log, topic
+
+TICKS = 1000  # duration=1 at 1 kHz
+CRC_AT = 1 + 8 + 3 * 8  # in a Chunk record: opcode, length, start and end time, uncompressed size, then the CRC
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory) -> Path:
+    return record_inproc(load_scenario("paper-2link", ["duration=1"]), tmp_path_factory.mktemp("logs") / "run.mcap",
+                         "run")
+
+
+def chunks(path: Path) -> list[ChunkIndex]:
+    with open(path, "rb") as f:
+        return sorted(make_reader(f).get_summary().chunk_indexes, key=lambda i: i.chunk_start_offset)
+
+
+def ticks_in(index: ChunkIndex) -> range:
+    """The ticks a chunk holds: in lockstep a message's log time is its tick's time (1 ms a tick)."""
+    return range(round(index.message_start_time / 1e6), round(index.message_end_time / 1e6) + 1)
+
+
+def flipped(log: Path, out: Path, at: int, count: int = 1) -> Path:
+    data = bytearray(log.read_bytes())
+    for i in range(at, at + count):
+        data[i] ^= 0xFF
+    out.write_bytes(data)
+    return out
+
+
+def cut(log: Path, out: Path, size: int) -> Path:
+    out.write_bytes(log.read_bytes()[:size])
+    return out
+
+
+def crc_flipped(log: Path, out: Path, number: int) -> tuple[Path, str]:
+    """The log with chunk `number`'s stored CRC damaged (its data intact), and the CRC part of the line."""
+    index = chunks(log)[number - 1]
+    at = index.chunk_start_offset + CRC_AT
+    crc = int.from_bytes(log.read_bytes()[at:at + 4], "little")
+    return flipped(log, out, at), f"fails its CRC check (stored {crc ^ 0xFF:#010x}, computed {crc:#010x})"
+
+
+def ticks(path: Path) -> set[int]:
+    return set(read_log(path).trace.seq.tolist())
+
+
+def test_a_chunk_that_does_not_decompress_is_skipped_and_the_others_read(log: Path, tmp_path: Path) -> None:
+    second = chunks(log)[1]
+    data_at = second.chunk_start_offset + second.chunk_length - second.compressed_size  # the data ends the record
+    bad = flipped(log, tmp_path / "zstd.mcap", data_at, 4)  # zstd's frame magic
+    lost = ticks_in(second)
+    damaged = read_log(bad)
+    assert damaged.problems == [f"{bad}: chunk 2 does not decompress (error determining content size from frame "
+                                f"header): ticks {lost[0]} to {lost[-1]} lost"]
+    assert damaged.complete and not damaged.warning
+    assert ticks(bad) == set(range(TICKS)) - set(lost)
+
+
+def test_bytes_flipped_inside_compressed_data_never_go_unnoticed(log: Path, tmp_path: Path) -> None:
+    # zstd decompresses many such flips without a word (the writer stores no zstd checksum): the
+    # chunk's CRC is what catches them, and the whole chunk is dropped rather than read wrong.
+    second = chunks(log)[1]
+    lost = set(ticks_in(second))
+    for offset in range(1000, second.compressed_size, 20000):
+        bad = flipped(log, tmp_path / "flip.mcap", second.chunk_start_offset + second.chunk_length - offset)
+        problem, = read_log(bad).problems
+        assert problem.startswith(f"{bad}: chunk 2 ") and problem.endswith(f": ticks {min(lost)} to {max(lost)} lost")
+        assert "fails its CRC check" in problem or "does not decompress" in problem
+        assert ticks(bad) == set(range(TICKS)) - lost
+
+
+def test_a_chunk_whose_crc_fails_is_skipped(log: Path, tmp_path: Path) -> None:
+    bad, crc = crc_flipped(log, tmp_path / "crc.mcap", 3)
+    lost = ticks_in(chunks(log)[2])
+    assert read_log(bad).problems == [f"{bad}: chunk 3 {crc}: ticks {lost[0]} to {lost[-1]} lost"]
+    assert ticks(bad) == set(range(TICKS)) - set(lost)
+
+
+def test_the_last_chunk_lost_is_all_ticks_from_its_first_on(log: Path, tmp_path: Path) -> None:
+    last_ticks = [i for i in chunks(log) if ticks_in(i)[-1] == TICKS - 1][0]
+    number = chunks(log).index(last_ticks) + 1
+    bad, crc = crc_flipped(log, tmp_path / "last.mcap", number)
+    first = ticks_in(last_ticks)[0]
+    assert read_log(bad).problems == [f"{bad}: chunk {number} {crc}: ticks from {first} on lost"]
+    assert ticks(bad) == set(range(first))
+
+
+def rewritten(log: Path, out: Path, replace: dict[tuple[str, int], bytes]) -> Path:
+    """The log written again by LogWriter, message for message, some messages' bytes replaced: by
+    (topic, index on its channel)."""
+    kinds = {topic(kind): kind for kind in MESSAGES}
+    original = read_log(log)
+    writer = LogWriter(out, original.trace.scenario, original.run_id)
+    with open(log, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            data = replace.get((channel.topic, message.sequence), message.data)
+            writer.write(kinds[channel.topic], msgspec.Raw(data), message.log_time)  # Raw: written as it is
+    writer.close()
+    return out
+
+
+def test_undecodable_messages_are_named_by_channel_and_tick_and_the_rest_is_read(log: Path, tmp_path: Path) -> None:
+    bad = rewritten(log, tmp_path / "messages.mcap", {
+        ("/telemetry", 500): b'{"seq":500,"t":0.5}',  # JSON, but not a Telemetry: its tick is still there
+        ("/state", 600): b"\xff{not json",  # not JSON: named by its index and log time
+    })
+    damaged = read_log(bad)
+    assert damaged.problems == [
+        f"{bad}: /telemetry message of tick 500 does not decode (Object missing required field `q_d`); skipped",
+        f"{bad}: /state message at index 600 (log time 600000000 ns) does not decode "
+        "(JSON is malformed: invalid character (byte 0)); skipped",
+    ]
+    assert damaged.complete and ticks(bad) == set(range(TICKS)) - {500, 600}  # the 399 ticks after them too
+    assert damaged.counts["state"] == damaged.counts["telemetry"] == TICKS - 1
+
+
+def test_a_truncated_log_is_read_up_to_its_last_complete_chunk_and_is_not_damaged(log: Path, tmp_path: Path) -> None:
+    third = chunks(log)[2]
+    short = cut(log, tmp_path / "cut.mcap", third.chunk_start_offset + third.chunk_length // 2)
+    truncated = read_log(short)
+    last = ticks_in(chunks(log)[1])[-1]
+    assert not truncated.complete and truncated.problems == []
+    assert truncated.warning == (f"{short}: log is truncated (the recorder did not finish it); read {last + 1} ticks "
+                                 f"up to t = {last / 1000:.3f} s of 1 s")
+    assert ticks(short) == set(range(last + 1))
+
+
+def test_a_truncated_log_still_has_its_chunks_checked_one_by_one(log: Path, tmp_path: Path) -> None:
+    bad, crc = crc_flipped(log, tmp_path / "crc.mcap", 2)
+    short = cut(bad, tmp_path / "cut.mcap", chunks(log)[3].chunk_start_offset)  # chunks 1 to 3 whole
+    damaged = read_log(short)
+    lost = ticks_in(chunks(log)[1])
+    assert damaged.problems == [f"{short}: chunk 2 {crc}: ticks {lost[0]} to {lost[-1]} lost"]
+    assert not damaged.complete and "log is truncated" in damaged.warning
+    assert ticks(short) == set(range(ticks_in(chunks(log)[2])[-1] + 1)) - set(lost)
+
+
+def test_a_damaged_summary_is_one_line_and_every_chunk_is_still_read(log: Path, tmp_path: Path) -> None:
+    footer = log.stat().st_size - 8 - (1 + 8 + 8 + 8 + 4)  # magic last; before it the Footer record
+    bad = flipped(log, tmp_path / "footer.mcap", footer)  # its opcode
+    damaged = read_log(bad)
+    assert damaged.problems == [f"{bad}: its summary is unreadable (unpack requires a buffer of 8 bytes), "
+                                "so it was read from the start"]
+    assert damaged.complete and ticks(bad) == set(range(TICKS))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Optional, Sequence
 
 import typer
 from rich.console import Console
@@ -21,11 +21,14 @@ TIMING = (("deadline_misses", "misses"), ("rtt_us.p50", "RTT p50 [µs]"), ("rtt_
 
 
 def evaluate_log(path: Path, steady_window: float | None = None) -> tuple[dict, Log]:
-    """The metrics of the run in `path` (plus "mcap", and "warning" when it is truncated)."""
+    """The metrics of the run in `path` (plus "mcap", "warning" when it is truncated and "problems" when it
+    is damaged: the metrics are then those of what could be read)."""
     log = read_log(path)
     result = evaluate(log.trace, steady_window) | {"mcap": str(path)}
     if not log.complete:
         result["warning"] = log.warning
+    if log.problems:
+        result["problems"] = log.problems
     return result, log
 
 
@@ -67,24 +70,36 @@ def rich_table(title: str, header: list[str], rows: list[list[str]]) -> Table:
     return table
 
 
+def print_lines(console: Console, severity: str, lines: Sequence[str]) -> None:
+    """Problems as `error: …` or `warning: …`, one line each, however wide."""
+    colour = "red" if severity == "error" else "yellow"
+    for line in lines:
+        console.print(f"[{colour}]{severity}:[/{colour}] {escape(line)}", highlight=False, soft_wrap=True)
+
+
 def command(
     logs: Annotated[list[Path], typer.Argument(help="MCAP logs written by a run", show_default=False)],
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object per log, one per line")] = False,
     steady_window: Annotated[Optional[float], typer.Option(
         help="steady-state window [s]; default: the scenario's steady_window")] = None,
 ) -> None:
-    """Compute a run's metrics from its MCAP alone. Exits 2 if any file is not a ctm log."""
+    """Compute a run's metrics from its MCAP alone.
+
+    Exits 2 if any file is not a ctm log or could not be read whole (a damaged chunk or message), with
+    one line per problem on stderr; what could be read is still evaluated and printed. A truncated log
+    (its recorder was killed) is evaluated up to its last complete chunk, with a warning."""
     err = Console(stderr=True)
     results, failed = [], False
     for path in logs:
         try:
             result, _ = evaluate_log(path, steady_window)
         except LogError as error:
-            err.print(f"[red]error:[/red] {escape(str(error))}", highlight=False, soft_wrap=True)
+            print_lines(err, "error", error.lines)
             failed = True
             continue
-        if "warning" in result:
-            err.print(f"[yellow]warning:[/yellow] {escape(result['warning'])}", highlight=False, soft_wrap=True)
+        print_lines(err, "warning", [result["warning"]] if "warning" in result else [])
+        print_lines(err, "error", result.get("problems", []))
+        failed = failed or "problems" in result
         results.append(result)
     if as_json or len(results) == 1:
         from ctm.cli import show  # cli imports this module: import at call time
@@ -93,7 +108,8 @@ def command(
             show(result, as_json)
     elif results:
         out = Console()
-        labels = [Path(r["mcap"]).stem + (" (truncated)" if "warning" in r else "") for r in results]
+        labels = [Path(r["mcap"]).stem + (" (truncated)" if "warning" in r else "")
+                  + (" (damaged)" if "problems" in r else "") for r in results]
         for table in metric_tables(results, labels):
             out.print(rich_table(*table))
     raise typer.Exit(2 if failed else 0)

@@ -15,12 +15,11 @@ from typing import TYPE_CHECKING, Annotated, Callable, Sequence
 import numpy as np
 import typer
 from rich.console import Console
-from rich.markup import escape
 
 from common.scenario import to_dict
 from common.statistics import differing, group, joint_column, spread
 from common.trace import Trace
-from ctm.evaluate import evaluate_log, metric_tables
+from ctm.evaluate import evaluate_log, metric_tables, print_lines
 from ctm.log import LogError
 from ctm.tables import ROWS
 
@@ -192,21 +191,26 @@ def log_paths(sources: Sequence[Path]) -> list[Path]:
     return paths
 
 
-def write_report(sources: Sequence[Path], out: Path, steady_window: float | None = None) -> tuple[Path, list[str]]:
-    """Figures and report.md for the logs in `sources`; returns the report and the problems met."""
-    results, traces, names, problems = [], [], [], []
+def write_report(sources: Sequence[Path], out: Path,
+                 steady_window: float | None = None) -> tuple[Path | None, list[str], list[str]]:
+    """Figures and report.md for the logs in `sources`, from what each could be read of.
+
+    Returns the report (None: no log was readable), then the warnings (truncated logs) and the
+    errors (files that are not ctm logs, damage), one line each."""
+    results, traces, names, warnings, errors = [], [], [], [], []
     for path in log_paths(sources):
         try:
             result, log = evaluate_log(path, steady_window)
         except LogError as err:
-            problems.append(str(err))
+            errors += err.lines
             continue
-        problems += [result["warning"]] if "warning" in result else []
+        warnings += [result["warning"]] if "warning" in result else []
+        errors += result.get("problems", [])
         results.append(result)
         traces.append(log.trace)
         names.append(path.stem)
     if not traces:
-        raise LogError("no readable ctm log among " + ", ".join(map(str, sources)))
+        return None, warnings, errors + ["no readable ctm log among " + ", ".join(map(str, sources))]
     labels = labels_for(traces, names)
     figures = plot_traces(traces, labels, out)
     lines = [f"# Report: {', '.join(sorted({r['scenario'] for r in results}))}\n",
@@ -214,11 +218,11 @@ def write_report(sources: Sequence[Path], out: Path, steady_window: float | None
              *(f"| {n} | {lab} | `{r['mcap']}` |" for n, lab, r in zip(names, labels, results)), "",
              metrics_markdown(results, labels), "## Figures\n",
              *(f"![{f.stem}]({f.name})\n" for f in figures)]
-    if problems:
-        lines += ["## Problems\n", *(f"- {p}" for p in problems)]
+    if warnings or errors:
+        lines += ["## Problems\n", *(f"- {p}" for p in errors + warnings)]
     report = out / "report.md"
     report.write_text("\n".join(lines) + "\n")
-    return report, problems
+    return report, warnings, errors
 
 
 def command(
@@ -226,13 +230,15 @@ def command(
     out: Annotated[Path, typer.Option(help="directory for the PNGs and report.md")] = Path("report"),
     steady_window: Annotated[float | None, typer.Option(help="steady-state window [s]")] = None,
 ) -> None:
-    """Plot runs per joint (overlaid) and write report.md with their metric tables."""
+    """Plot runs per joint (overlaid) and write report.md with their metric tables.
+
+    Exits 2 if any file is not a ctm log or could not be read whole (a damaged chunk or message), with
+    one line per problem on stderr; the report still shows what could be read. A truncated log is
+    shown up to its last complete chunk, with a warning."""
     err = Console(stderr=True)
-    try:
-        report, problems = write_report(sources, out, steady_window)
-    except LogError as error:
-        err.print(f"[red]error:[/red] {escape(str(error))}", highlight=False, soft_wrap=True)
-        raise typer.Exit(2)
-    for problem in problems:
-        err.print(f"[yellow]warning:[/yellow] {escape(problem)}", highlight=False, soft_wrap=True)
-    Console().print(f"wrote {report} and its figures")
+    report, warnings, errors = write_report(sources, out, steady_window)
+    print_lines(err, "warning", warnings)
+    print_lines(err, "error", errors)
+    if report:
+        Console().print(f"wrote {report} and its figures")
+    raise typer.Exit(2 if errors else 0)

@@ -5,16 +5,21 @@ that are not JSON or not their schema, files cut short."""
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import msgspec
 import pytest
 from mcap.reader import make_reader
 from mcap.records import ChunkIndex
+from typer.testing import CliRunner
 
 from common.messages import MESSAGES
 from common.scenario import load_scenario
 from ctm.campaign import record_inproc
+from ctm.cli import app
 from ctm.log import LogWriter, read_log, topic
 
 TICKS = 1000  # duration=1 at 1 kHz
@@ -160,3 +165,39 @@ def test_a_damaged_summary_is_one_line_and_every_chunk_is_still_read(log: Path, 
     assert damaged.problems == [f"{bad}: its summary is unreadable (unpack requires a buffer of 8 bytes), "
                                 "so it was read from the start"]
     assert damaged.complete and ticks(bad) == set(range(TICKS))
+
+
+def test_the_cli_prints_one_line_per_problem_exits_2_and_evaluates_what_it_read(log: Path, tmp_path: Path) -> None:
+    crc, _ = crc_flipped(log, tmp_path / "crc.mcap", 2)
+    messages = rewritten(log, tmp_path / "messages.mcap", {("/truth", 10): b"[]"})
+    short = cut(log, tmp_path / "cut.mcap", chunks(log)[2].chunk_start_offset)
+    first, first_crc = crc_flipped(log, tmp_path / "first.mcap", 1)
+    nothing = cut(first, tmp_path / "nothing.mcap", chunks(log)[1].chunk_start_offset)  # only chunk 1, damaged
+    damage, = read_log(crc).problems
+    command = [sys.executable, "-m", "ctm.cli", "evaluate", "--json", *map(str, (crc, messages, short, nothing))]
+    ran = subprocess.run(command, capture_output=True, text=True, timeout=60)
+    assert ran.returncode == 2 and "Traceback" not in ran.stderr
+    assert ran.stderr.splitlines() == [
+        f"error: {damage}",
+        f"error: {messages}: /truth message at index 10 (log time 10000000 ns) does not decode "
+        "(Expected `object`, got `array`); skipped",
+        f"warning: {read_log(short).warning}",
+        f"error: {nothing}: chunk 1 {first_crc}: ticks from 0 on lost",
+        f"error: {nothing}: the run holds no tick with both a State and a Telemetry message",
+    ]
+    results = [json.loads(line) for line in ran.stdout.splitlines()]
+    assert [r["steps"] for r in results] == [TICKS - len(ticks_in(chunks(log)[1])), TICKS - 1,
+                                             ticks_in(chunks(log)[1])[-1] + 1]
+    assert results[0]["problems"] == [damage] and "problems" not in results[2]
+    truncated = CliRunner().invoke(app, ["evaluate", str(short), str(log)])
+    assert truncated.exit_code == 0 and truncated.stderr.startswith("warning:") and truncated.stderr.count("\n") == 1
+
+
+def test_report_exits_2_with_one_line_per_problem_and_reports_what_it_read(log: Path, tmp_path: Path) -> None:
+    bad, crc = crc_flipped(log, tmp_path / "crc.mcap", 2)
+    result = CliRunner().invoke(app, ["report", str(bad), "--out", str(tmp_path / "report")])
+    lost = ticks_in(chunks(log)[1])
+    assert result.exit_code == 2
+    assert result.stderr.splitlines() == [f"error: {bad}: chunk 2 {crc}: ticks {lost[0]} to {lost[-1]} lost"]
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "## Problems" in report and f"chunk 2 {crc}" in report and "![torque](torque.png)" in report

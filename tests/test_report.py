@@ -26,10 +26,10 @@ def logs(tmp_path_factory) -> Path:
 
 
 def test_report_of_a_directory_writes_one_png_per_quantity_and_the_tables(logs: Path, tmp_path: Path) -> None:
-    (logs / "junk.mcap").write_text("not a log")  # a foreign file in the folder is reported, not fatal
+    (logs / "junk.mcap").write_text("not a log")  # a foreign file in the folder: reported, the report still written
     result = CliRunner().invoke(app, ["report", str(logs), "--out", str(tmp_path)])
     (logs / "junk.mcap").unlink()
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == 2, result.output  # as `ctm evaluate`: not every file was read whole
     assert "junk.mcap: not an MCAP file" in result.stderr
     for quantity in QUANTITIES:
         image = mpimg.imread(tmp_path / f"{quantity.name}.png")

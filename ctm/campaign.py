@@ -45,7 +45,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from common.scenario import Scenario, ScenarioError, load_scenario, to_json
 from common.statistics import dotted, flatten, group, joint_column, spread
-from ctm.evaluate import evaluate_log
+from ctm.evaluate import evaluate_log, print_lines
 from ctm.log import LogError, LogWriter
 from ctm.tables import ROWS
 
@@ -247,16 +247,35 @@ def one_line(err: BaseException) -> str:
     return " ".join(f"{type(err).__name__}: {err}".split())
 
 
-def reuse(run: Run, out_dir: Path) -> Outcome | None:
-    """The outcome of a run whose MCAP is already complete, evaluated from that MCAP."""
+def reuse(run: Run, out_dir: Path, console: Console) -> Outcome | None:
+    """The outcome of a run whose MCAP is already complete and whole, evaluated from that MCAP.
+
+    Any other MCAP is run again. A damaged one (not cut off but not read whole either) is first set
+    aside, with one warning line: the run makes its data again, and the file stays for whoever wants
+    to know what broke it."""
     path = mcap_path(out_dir, run.run_id)
     if not path.is_file():
         return None
     try:
         result, log = evaluate_log(path)
-    except LogError:
-        return None
-    return Outcome(run, "reused", result) if log.complete else None
+    except LogError as err:
+        damage = err.damage
+    else:
+        if log.complete and not log.problems:
+            return Outcome(run, "reused", result)
+        damage = log.problems
+    if damage:
+        aside = set_aside(path)
+        more = f" (and {len(damage) - 1} more problems)" if len(damage) > 1 else ""
+        print_lines(console, "warning", [f"{damage[0]}{more}; kept as {aside.name}, running {run.run_id} again"])
+    return None
+
+
+def set_aside(path: Path) -> Path:
+    """`x.mcap` renamed `x.mcap.damaged`: out of the way of the run and of every `*.mcap` (ctm report)."""
+    aside = path.with_name(path.name + ".damaged")
+    path.replace(aside)
+    return aside
 
 
 def progress_bar(console: Console) -> Progress:
@@ -277,7 +296,7 @@ def execute_all(runs: Sequence[Run], out_dir: Path, workers: int, backend: str =
     with progress_bar(console or Console(stderr=True)) as bar:
         checking = bar.add_task("checking existing logs", total=len(unique), running=0, failed=0)
         for run in unique:
-            found = reuse(run, out_dir)
+            found = reuse(run, out_dir, bar.console)
             outcomes.update({run.run_id: found} if found else {})
             bar.advance(checking)
         todo = [run for run in unique if run.run_id not in outcomes]

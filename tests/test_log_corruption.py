@@ -5,6 +5,7 @@ that are not JSON or not their schema, files cut short."""
 
 from __future__ import annotations
 
+import io
 import json
 import subprocess
 import sys
@@ -14,11 +15,12 @@ import msgspec
 import pytest
 from mcap.reader import make_reader
 from mcap.records import ChunkIndex
+from rich.console import Console
 from typer.testing import CliRunner
 
 from common.messages import MESSAGES
 from common.scenario import load_scenario
-from ctm.campaign import record_inproc
+from ctm.campaign import load_campaign, mcap_path, record_inproc, reuse
 from ctm.cli import app
 from ctm.log import LogWriter, read_log, topic
 
@@ -201,3 +203,22 @@ def test_report_exits_2_with_one_line_per_problem_and_reports_what_it_read(log: 
     assert result.stderr.splitlines() == [f"error: {bad}: chunk 2 {crc}: ticks {lost[0]} to {lost[-1]} lost"]
     report = (tmp_path / "report" / "report.md").read_text()
     assert "## Problems" in report and f"chunk 2 {crc}" in report and "![torque](torque.png)" in report
+
+
+def test_a_resumed_campaign_sets_a_damaged_log_aside_to_run_it_again(log: Path, tmp_path: Path) -> None:
+    spec = tmp_path / "tiny.toml"
+    spec.write_text('base = "paper-2link"\n[set]\nduration = 1.0\n')
+    run, = load_campaign(str(spec)).runs
+    path = mcap_path(tmp_path, run.run_id)
+    _, crc = crc_flipped(log, path, 1)
+    console = Console(file=io.StringIO())
+    assert reuse(run, tmp_path, console) is None  # so it is run again
+    lost = ticks_in(chunks(log)[0])
+    assert console.file.getvalue().splitlines() == [
+        f"warning: {path}: chunk 1 {crc}: ticks {lost[0]} to {lost[-1]} lost; kept as {path.name}.damaged, "
+        f"running {run.run_id} again"]
+    assert not path.exists() and read_log(path.with_name(path.name + ".damaged")).problems
+    cut(log, path, chunks(log)[1].chunk_start_offset)
+    assert reuse(run, tmp_path, console) is None and path.exists()  # interrupted: run again, as before, silently
+    path.write_bytes(log.read_bytes())
+    assert reuse(run, tmp_path, console).status == "reused" and len(console.file.getvalue().splitlines()) == 1

@@ -85,9 +85,9 @@ def command(
 ) -> None:
     """Compute a run's metrics from its MCAP alone.
 
-    Exits 2 if any file is not a ctm log or could not be read whole (a damaged chunk or message), with
-    one line per problem on stderr; what could be read is still evaluated and printed. A truncated log
-    (its recorder was killed) is evaluated up to its last complete chunk, with a warning."""
+    Exits 2 if a file is not a ctm log or is damaged, a line per problem on stderr; what was read is still printed.
+
+    A truncated log (its recorder was killed) is evaluated up to its last complete chunk, with a warning."""
     err = Console(stderr=True)
     results, failed = [], False
     for path in logs:

@@ -232,9 +232,9 @@ def command(
 ) -> None:
     """Plot runs per joint (overlaid) and write report.md with their metric tables.
 
-    Exits 2 if any file is not a ctm log or could not be read whole (a damaged chunk or message), with
-    one line per problem on stderr; the report still shows what could be read. A truncated log is
-    shown up to its last complete chunk, with a warning."""
+    Exits 2 if a file is not a ctm log or is damaged, a line per problem on stderr; what was read is still reported.
+
+    A truncated log (its recorder was killed) is shown up to its last complete chunk, with a warning."""
     err = Console(stderr=True)
     report, warnings, errors = write_report(sources, out, steady_window)
     print_lines(err, "warning", warnings)

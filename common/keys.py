@@ -1,14 +1,16 @@
 """Zenoh key expressions of a run, built in one place.
 
 Data of run `<run>` lives under `ctm/<run>/<kind>`. Each service announces itself with a
-liveliness token `ctm/alive/<service>/<run>/<schema hash>`: a peer built from other message
-definitions shows up with another hash and is refused with a message that says so, instead of
-failing later on a payload it cannot decode.
+liveliness token `ctm/alive/<service>/<run>/<schema hash>/<scenario hash>`: a peer built from
+other message definitions, or given another scenario, shows up with another hash and is refused
+before tick 0 with a message that says what differs, instead of failing later on a payload it
+cannot decode or running another experiment under the same name.
 """
 
 from __future__ import annotations
 
 import re
+from typing import NamedTuple
 
 from common.messages import MESSAGES, SCHEMA_HASH
 
@@ -45,10 +47,11 @@ def rearm_key(run: str) -> str:
     return f"{ROOT}/{check_run_id(run)}/rearm"
 
 
-def scenario_key(run: str) -> str:
-    """The plant's queryable that answers with the run's resolved scenario (JSON), for a controller
-    written outside ctm that must build itself from the run it joins."""
-    return f"{ROOT}/{check_run_id(run)}/scenario"
+def scenario_key(run: str, service: str) -> str:
+    """Each service's queryable that answers with the run's resolved scenario as it holds it (JSON):
+    for a peer whose token carries another scenario hash, and for a controller written outside ctm
+    that must build itself from the run it joins (`ctm/<run>/scenario/plant`)."""
+    return f"{ROOT}/{check_run_id(run)}/scenario/{service}"
 
 
 def run_wildcard(run: str) -> str:
@@ -56,18 +59,26 @@ def run_wildcard(run: str) -> str:
     return f"{ROOT}/{check_run_id(run)}/**"
 
 
-def token_key(service: str, run: str, schema_hash: str = SCHEMA_HASH) -> str:
-    return f"{ROOT}/{ALIVE}/{service}/{check_run_id(run)}/{schema_hash}"
+class Token(NamedTuple):
+    service: str
+    run: str
+    schema_hash: str
+    scenario_hash: str
+
+
+def token_key(service: str, run: str, scenario_hash: str, schema_hash: str = SCHEMA_HASH) -> str:
+    return f"{ROOT}/{ALIVE}/{service}/{check_run_id(run)}/{schema_hash}/{scenario_hash}"
 
 
 def tokens_of_run(run: str) -> str:
-    """The liveliness tokens of every service of the run, whatever its schema hash."""
-    return f"{ROOT}/{ALIVE}/*/{check_run_id(run)}/*"
+    """The liveliness tokens of every service of the run, whatever its hashes."""
+    return f"{ROOT}/{ALIVE}/*/{check_run_id(run)}/*/*"
 
 
-def parse_token(key: str) -> tuple[str, str, str]:
-    """(service, run, schema hash) of a liveliness token key."""
+def parse_token(key: str) -> Token:
+    """Service, run, message-schema hash and scenario hash of a liveliness token key."""
     parts = key.split("/")
-    if len(parts) != 5 or parts[:2] != [ROOT, ALIVE]:
-        raise KeyExprError(f"{key!r} is not a ctm liveliness token ({ROOT}/{ALIVE}/<service>/<run>/<hash>)")
-    return parts[2], parts[3], parts[4]
+    if len(parts) != 6 or parts[:2] != [ROOT, ALIVE]:
+        raise KeyExprError(f"{key!r} is not a ctm liveliness token "
+                           f"({ROOT}/{ALIVE}/<service>/<run>/<schema hash>/<scenario hash>)")
+    return Token(*parts[2:])

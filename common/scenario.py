@@ -8,6 +8,7 @@ the whole scenario when it is decoded: a bad field is a `ScenarioError` that nam
 
 from __future__ import annotations
 
+import hashlib
 import importlib.resources
 import sys
 import tomllib
@@ -25,7 +26,7 @@ Finite = Annotated[float, Meta(ge=-_BIG, le=_BIG)]
 Positive = Annotated[float, Meta(gt=0.0, le=_BIG)]
 NonNegative = Annotated[float, Meta(ge=0.0, le=_BIG)]
 PerJoint = Finite | list[Finite]
-MAX_TICKS = 10**8  # a run's tables are held in memory: 28 hours at 1 kHz
+MAX_TICKS = 10**7  # a run's disturbance table is held in memory (and its log on disk): 2.8 hours at 1 kHz
 PositivePerJoint = Positive | list[Positive]
 NonNegativePerJoint = NonNegative | list[NonNegative]
 Method = Literal["CV", "FD", "OB", "CDL", "PM"]
@@ -34,6 +35,10 @@ METHODS: tuple[str, ...] = ("CV", "FD", "OB", "CDL", "PM")
 
 class ScenarioError(ValueError):
     """A scenario that cannot be run, with a message that names the field and the problem."""
+
+
+class ScenarioMismatch(ScenarioError):
+    """Services of one run hold different scenarios; the message names the fields that differ."""
 
 
 class Spec(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, frozen=True):
@@ -257,3 +262,22 @@ def from_json(payload: bytes | str) -> Scenario:
 
 def to_dict(scenario: Scenario) -> dict:
     return msgspec.to_builtins(scenario)
+
+
+def scenario_hash(scenario: Scenario) -> str:
+    """A fingerprint of the resolved scenario: every field, defaults included."""
+    return hashlib.sha256(to_json(scenario)).hexdigest()[:12]
+
+
+def differences(ours: Scenario, theirs: Scenario, path: str = "$") -> list[tuple[str, object, object]]:
+    """(field path, our value, their value) of every leaf in which two scenarios differ, in field order."""
+    return _differences(to_dict(ours), to_dict(theirs), path)
+
+
+def _differences(ours: object, theirs: object, path: str) -> list[tuple[str, object, object]]:
+    if isinstance(ours, dict) and isinstance(theirs, dict):
+        found = []
+        for name in dict.fromkeys([*ours, *theirs]):
+            found += _differences(ours.get(name), theirs.get(name), f"{path}.{name}")
+        return found
+    return [] if ours == theirs else [(path, ours, theirs)]

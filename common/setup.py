@@ -146,9 +146,8 @@ def validate(scenario: Scenario) -> None:
     robot = robot_of(scenario)
     controller_of(scenario, robot)
     physics_of(scenario, robot, "pinocchio")  # the simulators' fields, whichever drive runs
-    disturbance_of(scenario, robot.dof)
     sensors_of(scenario, robot.dof)
     for table, field in (("plant", "safe_stiffness"), ("plant", "safe_damping"), ("sensors", "tachometer_noise"),
-                         ("gateway", "torque_limit")):
+                         ("gateway", "torque_limit"), ("disturbance", "magnitude")):
         if (value := getattr(getattr(scenario, table), field)) is not None:
             per_joint(value, robot.dof, f"{table}.{field}")

@@ -269,7 +269,7 @@ def reuse(run: Run, out_dir: Path, console: Console) -> Outcome | None:
     except LogError as err:
         damage = err.damage
     else:
-        if log.complete and not log.problems:
+        if log.complete and not log.problems and result["outcome"] != "aborted":  # cut short or aborted: again
             return Outcome(run, "reused", result)
         damage = log.problems
     if damage:
@@ -341,6 +341,8 @@ def finish(run: Run, future: Future) -> Outcome:
         return Outcome(run, "not run", error="interrupted")
     except Exception as err:  # the worker process itself died (BrokenProcessPool)
         return Outcome(run, "failed", error=one_line(err))
+    if result and result.get("outcome") == "aborted":  # it has a log, but not of the whole run: a failure
+        return Outcome(run, "failed", result, result["reason"], seconds)
     return Outcome(run, "done" if result else "failed", result, error, seconds)
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from common.keys import check_run_id
@@ -224,9 +225,11 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
         log = read_log(mcap)
     except LogError as err:
         raise LaunchError(f"the distributed run left no readable log ({err}):\n{report}") from None
-    if log.warning:
-        Console(stderr=True).print(f"[yellow]warning:[/yellow] {log.warning}", highlight=False, soft_wrap=True)
+    for line in [log.warning] * bool(log.warning) + log.problems:
+        Console(stderr=True).print(f"[yellow]warning:[/yellow] {escape(line)}", highlight=False, soft_wrap=True)
     result = {**evaluate(log.trace, complete=log.complete), "mcap": str(mcap)}
+    if log.problems:
+        result["problems"] = log.problems
     if failed:
         result["failed"] = {name: services.procs[name].returncode for name in failed}
         result["failure"] = report

@@ -24,6 +24,8 @@ import math
 import os
 import queue
 import signal
+import sys
+import threading
 import time
 from collections import deque
 from contextlib import contextmanager
@@ -34,8 +36,9 @@ import msgspec
 import zenoh
 
 from common.auth import authentic, tag
-from common.keys import data_keys, parse_token, token_key, tokens_of_run
+from common.keys import data_keys, parse_token, scenario_key, token_key, tokens_of_run
 from common.messages import CODECS, SCHEMA_HASH, Event
+from common.scenario import Scenario, ScenarioMismatch, differences, from_json, scenario_hash, to_json
 
 EMBEDDED: dict = {
     "mode": "peer",
@@ -57,6 +60,7 @@ EMBEDDED: dict = {
 ALIVE = "alive"  # inbox tag of a liveliness change, beside the message kinds
 QUERY = "query"  # inbox tag of a query to one of the node's queryables: (QUERY, query, its key expression)
 POLL_S = 0.2  # how often a blocked loop looks at the stop flag
+SCENARIO_TIMEOUT_S = 5.0  # how long to wait for a peer to say which scenario it runs
 
 
 class PeerError(RuntimeError):
@@ -107,9 +111,11 @@ class Signed:
 class Node:
     """One service of one run on its Zenoh session (see the module's docstring)."""
 
-    def __init__(self, session: zenoh.Session, service: str, run: str, mode: str, key: bytes | None) -> None:
+    def __init__(self, session: zenoh.Session, service: str, run: str, mode: str, key: bytes | None,
+                 scenario: Scenario | None) -> None:
         self.session = session
         self.key = key  # None: nothing signed, everything taken as authentic (tests, tools)
+        self.scenario = scenario  # None: a tool that is not part of the run's experiment
         self.service = service
         self.run = run
         self.mode = mode
@@ -123,6 +129,8 @@ class Node:
         self._handlers: dict[str, Callable[[zenoh.Query], None]] = {}
         self._declared = [session.liveliness().declare_subscriber(tokens_of_run(run), self._on_token, history=True)]
         self._events = self.publisher("event")
+        if scenario is not None:
+            self._serve_constant(scenario_key(run, service), to_json(scenario))
 
     # Callbacks: no Zenoh calls here, only the queue.
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -146,12 +154,26 @@ class Node:
         self._declared.append(self.session.declare_queryable(
             key_expr, lambda query: self.inbox.put((QUERY, query, key_expr))))
 
+    def _serve_constant(self, key_expr: str, payload: bytes) -> None:
+        """Answer every query on `key_expr` with `payload`, from a thread of its own: two services
+        that ask each other at once (each from its loop) must not wait for each other's loop."""
+        queryable = self.session.declare_queryable(key_expr)
+        self._declared.append(queryable)
+
+        def answer() -> None:
+            for query in queryable:  # ends when the queryable goes with the session
+                with query:
+                    query.reply(query.key_expr, payload)
+
+        threading.Thread(target=answer, daemon=True, name=f"answers {key_expr}").start()
+
     def publisher(self, kind: str) -> Signed:
         return Signed(self.session.declare_publisher(self.keys[kind], **publisher_options(kind, self.mode)), self.key)
 
     def announce(self) -> None:
         """Declare this service alive, once its subscribers exist."""
-        self._declared.append(self.session.liveliness().declare_token(token_key(self.service, self.run)))
+        token = token_key(self.service, self.run, "none" if self.scenario is None else scenario_hash(self.scenario))
+        self._declared.append(self.session.liveliness().declare_token(token))
 
     def event(self, t: float, kind: str, detail: str = "", seq: int = -1, **fields: object) -> None:
         """Publish an Event of this service (`fields`: its other fields, such as `counts`)."""
@@ -159,16 +181,33 @@ class Node:
         self._events.put(CODECS["event"].encode(message))
 
     def _on_liveliness(self, key: str, present: bool) -> None:
-        service, _, schema = parse_token(key)
+        service, _, schema, scenario = parse_token(key)
         if present and schema != SCHEMA_HASH:
             raise PeerError(f"the {service} of run {self.run} speaks message schema {schema}, this {self.service} "
                             f"speaks {SCHEMA_HASH}: run the same ctm version on both sides")
+        if present and self.scenario is not None and scenario not in ("none", scenario_hash(self.scenario)):
+            if not self.required:  # before tick 0: refuse to start a run of two experiments
+                raise ScenarioMismatch(self._mismatch(service, scenario))
+            print(f"{self.service}: ignored a {service} of run {self.run} with another scenario ({scenario})",
+                  file=sys.stderr)
+            return
         if present:
             self.peers.add(service)
             return
         self.peers.discard(service)
         if service in self.required:
             raise PeerError(self._departure(service))
+
+    def _mismatch(self, service: str, theirs: str) -> str:
+        """The first fields in which `service`'s scenario differs from this one's, and both values."""
+        replies = [r for r in self.session.get(scenario_key(self.run, service), timeout=SCENARIO_TIMEOUT_S) if r.ok]
+        head = f"the {service} of run {self.run} runs another scenario"
+        if not replies:
+            return f"{head} (hash {theirs}, here {scenario_hash(self.scenario)}); it did not say which"
+        found = differences(self.scenario, from_json(replies[0].ok.payload.to_bytes()))
+        listed = "; ".join(f"{path}: {ours!r} here, {other!r} in the {service}" for path, ours, other in found[:3])
+        more = f"; and {len(found) - 3} more" if len(found) > 3 else ""
+        return f"{head}: {listed}{more}. Start every service of a run with the same scenario"
 
     def _departure(self, service: str) -> str:
         """Why a required peer is gone: it left, or this node lost every link (then it is the link)."""
@@ -257,11 +296,12 @@ def non_finite_field(message: msgspec.Struct) -> str:
 
 
 @contextmanager
-def open_node(service: str, run: str, mode: str, config: zenoh.Config, key: bytes | None = None) -> Iterator[Node]:
+def open_node(service: str, run: str, mode: str, config: zenoh.Config, key: bytes | None = None,
+              scenario: Scenario | None = None) -> Iterator[Node]:
     """A Node whose session is closed on the way out, with SIGTERM/SIGINT turned into `Stopped`."""
     gc.freeze()  # what the service built so far lives all run long: keep it out of the collector's sweeps
     with zenoh.open(config) as session:
-        node = Node(session, service, run, mode, key)
+        node = Node(session, service, run, mode, key, scenario)
 
         def stop(_signum: int, _frame: object) -> None:
             node.stopping = True

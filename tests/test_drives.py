@@ -118,9 +118,9 @@ def test_a_plant_whose_drive_has_other_joints_refuses_before_tick_0(tmp_path: Pa
 def test_a_drive_that_raises_aborts_the_run_naming_the_drive_and_the_method(tmp_path: Path) -> None:
     out = ctm("run", "paper-2link", "--mode", "realtime", "--set", "duration=2", "--drive", "toy_drives:Faulty",
               "--out", str(tmp_path))
-    # Whichever service the launcher sees fail first (the plant, or the recorder that finalised on
-    # the plant's aborted Event), its line names the drive, the method and the error.
-    assert out.returncode == 2 and "drive toy_drives:Faulty: write() raised ConnectionError: bus off" in out.stderr
+    # The log is there and says the run was aborted, and why: the drive, the method and the error.
+    assert out.returncode == 3 and "outcome: aborted" in out.stdout
+    assert "drive toy_drives:Faulty: write() raised ConnectionError: bus off" in out.stdout
     log = read_log(next(tmp_path.glob("*.mcap")))
     aborted = [e for e in log.events if e["kind"] == "aborted"]
     assert len(aborted) == 1 and "write() raised ConnectionError: bus off" in aborted[0]["detail"]

@@ -67,8 +67,9 @@ def test_realtime_run_reports_round_trips_and_misses(tmp_path: Path) -> None:
     out = subprocess.run([sys.executable, "-m", "ctm.cli", "run", "paper-panda6", "--mode", "realtime",
                           "--set", "duration=0.5", "--out", str(tmp_path), "--json"],
                          capture_output=True, text=True, timeout=90)
-    assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
+    # A loaded machine may miss more than the 1 % a run may miss and still be `ok`: it says so.
+    assert result["outcome"] in ("ok", "degraded") and out.returncode == (0 if result["outcome"] == "ok" else 3)
     assert result["mode"] == "realtime" and isinstance(result["deadline_misses"], int)
     assert 0 < result["rtt_us"]["p50"] <= result["rtt_us"]["p99"] <= result["rtt_us"]["max"]
     log = read_log(Path(result["mcap"]))
@@ -95,7 +96,7 @@ def test_malformed_messages_are_counted_and_reported_not_fatal(tmp_path: Path) -
         with open_node("injector", run, "lockstep", zenoh_config(connect=[endpoint], env={}), read_key(key_file)) as node:
             node.wait_for(["plant", "controller", "recorder"], 60.0)  # the recorder logs the rejections
             # An outsider (a controller written without ctm, say) gets the run's scenario from the plant.
-            (reply,) = node.session.get(scenario_key(run), timeout=10.0)
+            (reply,) = node.session.get(scenario_key(run, "plant"), timeout=10.0)
             assert from_json(reply.ok.payload.to_bytes()) == scenario
             torques, states = node.publisher("torque"), node.publisher("state")
             torques.put(b"\xc1 not a torque")
@@ -129,6 +130,23 @@ def test_service_without_peers_exits_with_a_clear_message(tmp_path: Path) -> Non
     assert out.returncode == 1
     assert "no plant for run lonely within 1 s" in out.stderr
     assert time.monotonic() - started < 20  # imports, then the one second
+
+
+def test_a_controller_given_another_scenario_is_refused_before_tick_0_naming_the_field(tmp_path: Path) -> None:
+    """Services started by hand, the controller with another method: all three refuse to start the
+    run, each naming the field and both values; nothing was run."""
+    endpoint, key = f"tcp/127.0.0.1:{free_port()}", write_key_file(tmp_path)
+    shared = ["paper-2link", "--run", "two-minds", "--key-file", str(key), "--peer-timeout", "30"]
+    sets = {"plant": ["--listen", endpoint], "controller": ["--connect", endpoint, "--set", "control.method=OB"],
+            "recorder": ["--connect", endpoint, "--out", str(tmp_path / "two-minds.mcap")]}
+    procs = {name: subprocess.Popen([sys.executable, "-m", "ctm.serve", name, *shared, *extra],
+                                    stderr=subprocess.PIPE, text=True) for name, extra in sets.items()}
+    errors = {name: proc.communicate(timeout=90)[1] for name, proc in procs.items()}
+    assert procs["controller"].returncode == 2, errors
+    assert "$.control.method: 'OB' here, 'PM' in the plant" in errors["controller"]
+    assert procs["plant"].returncode == 2 and "$.control.method: 'PM' here, 'OB' in the controller" in errors["plant"]
+    assert len(errors["plant"].strip().splitlines()) == 1
+    assert not (tmp_path / "two-minds.mcap").exists() or read_log(tmp_path / "two-minds.mcap").trace.ticks == 0
 
 
 def test_a_bad_scenario_is_refused_before_any_service_starts(tmp_path: Path) -> None:
@@ -224,6 +242,14 @@ def test_a_killed_controller_aborts_the_run_and_the_log_keeps_every_tick_until_t
     assert log.counts["truth"] == log.counts["state"] - 1
     for controller_count in (log.counts["torque"], log.counts["telemetry"], log.trace.ticks):
         assert log.counts["truth"] - 1 <= controller_count <= log.counts["truth"]
+    # `ctm evaluate` calls it aborted, says why, and counts from the aborted Event, not the last State.
+    evaluated = subprocess.run([sys.executable, "-m", "ctm.cli", "evaluate", str(mcap), "--json"],
+                               capture_output=True, text=True, timeout=60)
+    result, aborted = json.loads(evaluated.stdout), [e for e in log.events if e["kind"] == "aborted"][-1]
+    assert evaluated.returncode == 3 and result["outcome"] == "aborted"
+    assert result["reason"] == f"the plant aborted the run at tick {aborted['seq']}: the controller of run no-brain went away"
+    assert result["closing"]["kind"] == "aborted" and result["closing"]["seq"] == aborted["seq"]
+    assert all(result["gateway"][key] == value for key, value in aborted["counts"].items())
 
 
 def test_services_run_as_clients_of_a_router_with_the_deploy_configs(tmp_path: Path) -> None:
@@ -259,6 +285,9 @@ def test_a_hung_controller_trips_the_watchdog_into_the_safe_state_in_realtime(tm
     log = read_log(mcap)
     trips = [e for e in log.events if e["kind"] == "watchdog"]
     assert len(trips) == 1 and "without a valid torque" in trips[0]["detail"]
+    result = evaluate(log.trace, complete=log.complete)
+    assert result["outcome"] == "safe-state" and result["watchdog_trips"] == 1 and "watchdog tripped" in result["reason"]
+    assert result["max_consecutive_misses"] >= 200  # 0.2 s without a valid torque, at 1 kHz
     end = next(e for e in log.events if e["kind"] == "end")
     assert end["counts"]["watchdog"] == 1 and end["counts"]["missed"] >= scenario.gateway.watchdog_misses
     # After the trip the applied torque is the safe one, whatever the controller asked for: the

@@ -30,8 +30,8 @@ def test_keys_of_a_run() -> None:
     assert data_key("r1", "state") == "ctm/r1/state"
     assert set(data_keys("r1").values()) == {f"ctm/r1/{k}" for k in ("state", "torque", "telemetry", "truth", "event")}
     assert run_wildcard("r1") == "ctm/r1/**"
-    assert tokens_of_run("r1") == "ctm/alive/*/r1/*"
-    assert parse_token(token_key("plant", "r1")) == ("plant", "r1", SCHEMA_HASH)
+    assert tokens_of_run("r1") == "ctm/alive/*/r1/*/*"
+    assert parse_token(token_key("plant", "r1", "c5a255827090")) == ("plant", "r1", SCHEMA_HASH, "c5a255827090")
 
 
 @pytest.mark.parametrize("bad", ["a/b", "*", "a**", "", "alive", "x y", "$", "q?"])
@@ -139,7 +139,7 @@ def test_missing_peer_is_named_after_the_timeout() -> None:
 def test_peer_with_another_schema_is_refused_by_name() -> None:
     with ExitStack() as stack:
         plant, controller, _ = pair(stack, "t-schema")
-        controller.session.liveliness().declare_token(token_key("controller", "t-schema", "0123456789ab"))
+        controller.session.liveliness().declare_token(token_key("controller", "t-schema", "none", "0123456789ab"))
         with pytest.raises(PeerError, match=f"speaks message schema 0123456789ab, this plant speaks {SCHEMA_HASH}"):
             plant.wait_for(["controller"], 5.0)
 

@@ -45,7 +45,7 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, key: bytes, peer_ti
     dof = controller.law.robot.dof
     last = scenario.steps - 1
     encode_torque, encode_telemetry = CODECS["torque"].encode, CODECS["telemetry"].encode
-    with open_node("controller", run, scenario.clock.mode, config, key) as node:
+    with open_node("controller", run, scenario.clock.mode, config, key, scenario) as node:
         node.subscribe(node.keys["state"])
         node.subscribe(node.keys["event"])
         torques, telemetry = node.publisher("torque"), node.publisher("telemetry")

@@ -26,10 +26,10 @@ import time
 import zenoh
 
 from common.drive import Drive, DriveFault, Reading
-from common.keys import rearm_key, scenario_key
+from common.keys import rearm_key
 from common.loop import DelayLine, PlantSide
 from common.messages import CODECS, TICK_KINDS, State, Torque, Truth
-from common.scenario import Scenario, to_json
+from common.scenario import Scenario
 from common.setup import robot_of
 from ctm.clock import wait_until
 from ctm.scheduling import tighten_timer_slack
@@ -245,11 +245,10 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, key: bytes, peer_ti
     drive = Supervised(open_drive(scenario, nominal.dof), scenario.plant.drive)
     plant = PlantSide(scenario, drive, nominal)
     try:
-        with open_node("plant", run, scenario.clock.mode, config, key) as node:
+        with open_node("plant", run, scenario.clock.mode, config, key, scenario) as node:
             node.subscribe(node.keys["torque"])
             out = Outputs(node)
             node.answer(rearm_key(run), lambda query: rearm(query, plant, out))
-            node.answer(scenario_key(run), lambda query: query.reply(query.key_expr, to_json(scenario)))
             node.announce()
             node.wait_for(("controller", "recorder"), peer_timeout)
             node.required = frozenset({"controller", "recorder"})

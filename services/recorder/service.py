@@ -155,7 +155,7 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, out: Path, key: byt
     os.nice(NICENESS)
     live = None if live_port is None else LiveView(live_port)
     try:
-        with open_node("recorder", run, scenario.clock.mode, config, key) as node:
+        with open_node("recorder", run, scenario.clock.mode, config, key, scenario) as node:
             node.subscribe(run_wildcard(run))
             node.wait_for(("plant", "controller"), peer_timeout)
             node.required = frozenset({"plant"})

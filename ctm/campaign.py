@@ -32,10 +32,11 @@ import signal
 import time
 import tomllib
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Annotated, Callable, Optional, Sequence
+from typing import Annotated, Callable, Iterator, NoReturn, Optional, Protocol, Sequence
 
 import msgspec
 import typer
@@ -265,16 +266,84 @@ def progress_bar(console: Console) -> Progress:
                     TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=console)
 
 
-def execute_all(runs: Sequence[Run], out_dir: Path, workers: int, backend: str = "zenoh",
-                console: Console | None = None) -> list[Outcome]:
-    """Every run not yet complete in `out_dir`, `workers` at a time; outcomes in the order of `runs`.
+Attempted = tuple[dict | None, str, float]  # what `attempt` gives: metrics, error, seconds
+
+
+class Pool(Protocol):
+    """Where the runs of one `execute_all` go: this machine's processes or a Dask cluster."""
+
+    def slots(self) -> int:
+        """How many runs to keep submitted: as many as can run at once now."""
+
+    def submit(self, run: Run) -> Future:
+        """Start `run`; the future's value is what `collect` takes."""
+
+    def collect(self, run: Run, value: object) -> Attempted:
+        """The run's outcome on this machine, its MCAP in the out directory."""
+
+    def shutdown(self) -> None:
+        """Wait for the runs that are running; start no other."""
+
+
+class Where(Protocol):
+    """A kind of pool, named in reports (`str`)."""
+
+    def open(self, out_dir: Path) -> AbstractContextManager[Pool]: ...
+
+
+@dataclass(frozen=True)
+class Local:
+    """Runs in spawned processes of this machine, `workers` at a time."""
+
+    backend: str
+    workers: int
+
+    def __str__(self) -> str:
+        return f"{self.backend}, {self.workers} at a time"
+
+    @contextmanager
+    def open(self, out_dir: Path) -> Iterator[Pool]:
+        with ProcessPoolExecutor(max(1, self.workers), mp_context=get_context("spawn")) as executor:
+            yield LocalPool(self, executor, out_dir)
+
+
+@dataclass(frozen=True)
+class LocalPool:
+    where: Local
+    executor: ProcessPoolExecutor
+    out_dir: Path
+
+    def slots(self) -> int:
+        return max(1, self.where.workers)
+
+    def submit(self, run: Run) -> Future:
+        return self.executor.submit(attempt, self.where.backend, run.scenario, self.out_dir, run.run_id)
+
+    def collect(self, run: Run, value: object) -> Attempted:
+        return value  # the worker process wrote the MCAP where it belongs
+
+    def shutdown(self) -> None:
+        self.executor.shutdown(wait=True, cancel_futures=True)
+
+
+def where_of(backend: str, workers: int | None, scheduler: str | None) -> Where:
+    """This machine's process pool, or the Dask cluster behind `scheduler`."""
+    if scheduler is None:
+        return Local(backend, workers or default_workers(backend))
+    from ctm.cluster import Cluster
+
+    return Cluster(scheduler, backend, workers)
+
+
+def execute_all(runs: Sequence[Run], out_dir: Path, where: Where, console: Console | None = None) -> list[Outcome]:
+    """Every run not yet complete in `out_dir`, as many at a time as `where` takes; outcomes in the
+    order of `runs`.
 
     On Ctrl-C (or SIGTERM) no further run starts, the running ones end, and the outcomes so far
     are returned with the rest "not run", so that the caller still writes what is done."""
     unique = list({run.run_id: run for run in runs}.values())  # studies may share a run
-    workers = max(1, workers)
     outcomes: dict[str, Outcome] = {}
-    with progress_bar(console or Console(stderr=True)) as bar:
+    with where.open(out_dir) as pool, progress_bar(console or Console(stderr=True)) as bar:
         checking = bar.add_task("checking existing logs", total=len(unique), running=0, failed=0)
         for run in unique:
             found = reuse(run, out_dir)
@@ -282,37 +351,36 @@ def execute_all(runs: Sequence[Run], out_dir: Path, workers: int, backend: str =
             bar.advance(checking)
         todo = [run for run in unique if run.run_id not in outcomes]
         task = bar.add_task(f"{len(todo)} runs ({len(outcomes)} reused)", total=len(todo), running=0, failed=0)
-        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-            pending: dict[Future, Run] = {}
-            queue = iter(todo)
-            try:
-                while True:
-                    # Only `workers` runs are submitted at a time, so "running" is exact.
-                    for run in itertools.islice(queue, workers - len(pending)):
-                        pending[pool.submit(attempt, backend, run.scenario, out_dir, run.run_id)] = run
-                    if not pending:
-                        break
-                    bar.update(task, running=len(pending))
-                    finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                    for future in finished:
-                        run = pending.pop(future)
-                        outcomes[run.run_id] = finish(run, future)
-                    failed = sum(o.status == "failed" for o in outcomes.values())
-                    bar.update(task, advance=len(finished), running=len(pending), failed=failed)
-            except KeyboardInterrupt:
-                bar.console.print(f"[yellow]interrupted:[/yellow] waiting for the {len(pending)} running runs, "
-                                  "starting no other; rerun the same command to resume")
-                pool.shutdown(wait=True, cancel_futures=True)
-                outcomes.update({run.run_id: finish(run, future) for future, run in pending.items()})
+        pending: dict[Future, Run] = {}
+        queue = iter(todo)
+        try:
+            while True:
+                # Only as many runs are submitted as can run, so "running" is exact.
+                for run in itertools.islice(queue, max(0, pool.slots() - len(pending))):
+                    pending[pool.submit(run)] = run
+                if not pending:
+                    break
+                bar.update(task, running=len(pending))
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    run = pending.pop(future)
+                    outcomes[run.run_id] = finish(run, future, pool)
+                failed = sum(o.status == "failed" for o in outcomes.values())
+                bar.update(task, advance=len(finished), running=len(pending), failed=failed)
+        except KeyboardInterrupt:
+            bar.console.print(f"[yellow]interrupted:[/yellow] waiting for the {len(pending)} running runs, "
+                              "starting no other; rerun the same command to resume")
+            pool.shutdown()
+            outcomes.update({run.run_id: finish(run, future, pool) for future, run in pending.items()})
     return [outcomes.get(run.run_id, Outcome(run, "not run")) for run in runs]
 
 
-def finish(run: Run, future: Future) -> Outcome:
+def finish(run: Run, future: Future, pool: Pool) -> Outcome:
     try:
-        result, error, seconds = future.result()
+        result, error, seconds = pool.collect(run, future.result())
     except KeyboardInterrupt:  # Ctrl-C reached the worker too
         return Outcome(run, "not run", error="interrupted")
-    except Exception as err:  # the worker process itself died (BrokenProcessPool)
+    except Exception as err:  # the worker itself died (BrokenProcessPool, KilledWorker), or its MCAP did not arrive
         return Outcome(run, "failed", error=one_line(err))
     return Outcome(run, "done" if result else "failed", result, error, seconds)
 
@@ -388,31 +456,49 @@ def write_results(campaign: Campaign, outcomes: Sequence[Outcome], out: Path) ->
     return [write_csv(rows, out / "results.csv"), write_summary(campaign, rows, out, figures), *figures]
 
 
-def run_campaign(campaign: Campaign, out: Path, workers: int, backend: str = "zenoh") -> list[Outcome]:
-    outcomes = execute_all(campaign.runs, out / "runs", workers, backend)
+def run_campaign(campaign: Campaign, out: Path, where: Where) -> list[Outcome]:
+    outcomes = execute_all(campaign.runs, out / "runs", where)
     write_results(campaign, outcomes, out)
     return outcomes
+
+
+def refuse(message: str) -> NoReturn:
+    """Bad input, or a cluster that cannot take the runs: one line, exit 2."""
+    Console(stderr=True).print(f"[red]error:[/red] {escape(message)}", highlight=False, soft_wrap=True)
+    raise typer.Exit(2)
+
+
+WorkersOption = Annotated[Optional[int], typer.Option(
+    help="runs at a time [default: what the machine sustains; with --scheduler, what the workers offer]")]
+SchedulerOption = Annotated[Optional[str], typer.Option(
+    envvar="DASK_SCHEDULER_ADDRESS", show_default=False,
+    help="run on the Dask cluster of this scheduler, tcp://HOST:PORT (see the README's Campaigns on a cluster)")]
 
 
 def command(
     campaign_file: Annotated[str, typer.Argument(help="campaign TOML, or the name of a built-in campaign",
                                                  show_default=False)],
-    workers: Annotated[Optional[int], typer.Option(help="runs at a time [default: what the machine sustains]")] = None,
+    workers: WorkersOption = None,
     out: Annotated[Optional[Path], typer.Option(help="results directory [default: campaigns/<name>]")] = None,
     inproc: Annotated[bool, typer.Option("--inproc", help="plant and controller in one process, no Zenoh")] = False,
+    scheduler: SchedulerOption = None,
 ) -> None:
     """Run a grid of scenarios times seeds in parallel; rerun to resume. Exits 1 if any run failed."""
-    err = Console(stderr=True)
+    from ctm.cluster import ClusterError
+
     try:
         campaign = load_campaign(campaign_file)
     except CampaignError as error:
-        err.print(f"[red]error:[/red] {escape(str(error))}", highlight=False, soft_wrap=True)
-        raise typer.Exit(2)
-    backend = "inproc" if inproc else "zenoh"
+        refuse(str(error))
+    where = where_of("inproc" if inproc else "zenoh", workers, scheduler)
     out = out or Path("campaigns") / campaign.name
     # SIGTERM stops a campaign as Ctrl-C does: what is done is written, the rest resumes later.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
-    outcomes = run_campaign(campaign, out, workers or default_workers(backend), backend)
+    try:
+        outcomes = run_campaign(campaign, out, where)
+    except ClusterError as error:
+        refuse(str(error))
     counts = {s: sum(o.status == s for o in outcomes) for s in ("done", "reused", "failed", "not run")}
-    err.print(f"{campaign.name}: " + ", ".join(f"{n} {s}" for s, n in counts.items()) + f" → {out}/summary.md")
+    Console(stderr=True).print(f"{campaign.name}: " + ", ".join(f"{n} {s}" for s, n in counts.items())
+                               + f" → {out}/summary.md")
     raise typer.Exit(130 if counts["not run"] else 1 if counts["failed"] else 0)

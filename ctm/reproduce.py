@@ -18,7 +18,8 @@ import typer
 from rich.console import Console
 
 from common.statistics import group, reduction, spread
-from ctm.campaign import Campaign, Outcome, default_workers, execute_all, load_campaign, write_results
+from ctm.campaign import (Campaign, Outcome, SchedulerOption, Where, WorkersOption, execute_all, load_campaign, refuse,
+                          where_of, write_results)
 from ctm.log import read_log
 from ctm.report import METRIC_LABELS, markdown_table, plot_traces
 
@@ -162,7 +163,7 @@ def figures(campaigns: dict[str, list[Outcome]], out: Path) -> list[Path]:
 
 
 def write_reproduction(campaigns: dict[str, Campaign], outcomes: dict[str, list[Outcome]], out: Path,
-                       seconds: float, backend: str, workers: int) -> Path:
+                       seconds: float, where: Where) -> Path:
     sections, losses = [], []
     for table in TABLES:
         text, found = paper_table(table, outcomes[table.campaign])
@@ -175,7 +176,7 @@ def write_reproduction(campaigns: dict[str, Campaign], outcomes: dict[str, list[
     total, reused = len(unique), sum(o.status == "reused" for o in unique.values())
     lines = [
         "# Reproduction of Park & Kim, Tables I, III and IV\n",
-        f"{total} runs ({reused} of them reused from an earlier run; {backend}, {workers} at a time) in "
+        f"{total} runs ({reused} of them reused from an earlier run; {where}) in "
         f"{seconds:.0f} s. Reductions are 1 − PM/other in percent (the paper's reading: Table I's 38 % and "
         "57 %) and, the other way, other/PM − 1; a negative figure (bold) is a place where PM does worse. "
         f"\"Better\" below means smaller by more than {TIE_RELATIVE:.0%} and {TIE_ABSOLUTE:g}; closer is a tie.\n",
@@ -193,17 +194,17 @@ def write_reproduction(campaigns: dict[str, Campaign], outcomes: dict[str, list[
     return path
 
 
-def reproduce(out: Path, seeds: int | None, workers: int, backend: str = "zenoh") -> tuple[Path, list[Outcome]]:
+def reproduce(out: Path, seeds: int | None, where: Where) -> tuple[Path, list[Outcome]]:
     """Run the three studies in one pool (shared runs once) and write every result under `out`."""
     start = time.monotonic()
     campaigns = {name: load_campaign(name, seeds=seeds if name == "paper-disturbances" else None)
                  for name in ("paper-table1", "paper-tables34", "paper-disturbances")}
     every = [run for c in campaigns.values() for run in c.runs]
-    done = {o.run.run_id: o for o in execute_all(every, out / "runs", workers, backend)}
+    done = {o.run.run_id: o for o in execute_all(every, out / "runs", where)}
     outcomes = {name: [done[run.run_id] for run in c.runs] for name, c in campaigns.items()}
     for name, campaign in campaigns.items():
         write_results(campaign, outcomes[name], out / name)
-    path = write_reproduction(campaigns, outcomes, out, time.monotonic() - start, backend, workers)
+    path = write_reproduction(campaigns, outcomes, out, time.monotonic() - start, where)
     return path, list(done.values())
 
 
@@ -211,16 +212,19 @@ def command(
     study: Annotated[str, typer.Argument(help="what to reproduce: paper")] = "paper",
     out: Annotated[Path, typer.Option(help="directory for the runs and the report")] = Path("reproduce"),
     seeds: Annotated[Optional[int], typer.Option(help="seeds per cell of the disturbance study [default: 2]")] = None,
-    workers: Annotated[Optional[int], typer.Option(help="runs at a time [default: what the machine sustains]")] = None,
+    workers: WorkersOption = None,
     inproc: Annotated[bool, typer.Option("--inproc", help="plant and controller in one process, no Zenoh")] = False,
+    scheduler: SchedulerOption = None,
 ) -> None:
     """Run the paper's studies and write reproduce.md with our tables next to the paper's."""
-    err = Console(stderr=True)
+    from ctm.cluster import ClusterError
+
     if study != "paper":
-        err.print(f"[red]error:[/red] unknown study {study!r}: the only one is 'paper'", highlight=False)
-        raise typer.Exit(2)
-    backend = "inproc" if inproc else "zenoh"
-    path, outcomes = reproduce(out, seeds, workers or default_workers(backend), backend)
+        refuse(f"unknown study {study!r}: the only one is 'paper'")
+    try:
+        path, outcomes = reproduce(out, seeds, where_of("inproc" if inproc else "zenoh", workers, scheduler))
+    except ClusterError as error:
+        refuse(str(error))
     failed = sum(o.status not in OK for o in outcomes)
-    err.print(f"wrote {path} ({len(outcomes)} runs, {failed} failed)")
+    Console(stderr=True).print(f"wrote {path} ({len(outcomes)} runs, {failed} failed)")
     raise typer.Exit(1 if failed else 0)

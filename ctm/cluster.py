@@ -1,9 +1,10 @@
 """Campaign runs on a Dask distributed cluster: `ctm campaign FILE --scheduler tcp://HOST:8786`.
 
 Each run is one Dask task (`run_on_worker`) on one worker: `attempt`, as in a local campaign, over
-Zenoh between the three services on that worker's machine, or `--inproc`. A run over Zenoh takes
-one unit of the worker resource `zenoh`, so that a machine runs no more of them at once than it
-declared (`dask worker … --resources zenoh=N`, N what `default_workers` gives there).
+Zenoh between the three services on that worker's machine, or `--inproc`, in a spawned process of
+the worker's (`RunProcesses`). A run over Zenoh takes one unit of the worker resource `zenoh`, so
+that a machine runs no more of them at once than it declared (`dask worker … --resources zenoh=N`,
+N what `default_workers` gives there).
 
 Where the workers see the client's out directory at the same path (a shared file system: the
 client leaves a marker file there and each worker looks for it), they write each MCAP into it and
@@ -21,23 +22,27 @@ from __future__ import annotations
 import hashlib
 import os
 import secrets
+import socket
 import tempfile
 from collections import Counter
-from concurrent.futures import Executor, Future
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from multiprocessing import current_process, get_context
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterator
+from typing import Iterator
 
+import dask
+from distributed import Client, Worker
+from distributed.comm import resolve_address
+from distributed.diagnostics.plugin import WorkerPlugin
 from rich.console import Console
 
 from common.scenario import Scenario
 from ctm.campaign import Attempted, Run, attempt, mcap_path, one_line
 
-if TYPE_CHECKING:
-    from distributed import Client
-
 RESOURCE = "zenoh"  # worker resource: Zenoh runs the worker's machine holds at once
+EXECUTOR = "ctm-runs"  # the worker executor that the runs go to (`RunProcesses`)
 
 
 class ClusterError(RuntimeError):
@@ -99,13 +104,33 @@ def digest(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+class RunProcesses(WorkerPlugin):
+    """A pool of spawned processes on each worker, one per thread, that the runs execute in, as a
+    local campaign's do: an --inproc run, and every run's MCAP writing and evaluation, is Python
+    that in the worker's own threads would take turns for its one interpreter lock (16 --inproc
+    runs on 2 cores: 34 runs/min in two threads, 70 in two processes).
+
+    A daemonic worker process (a nanny's, unless `distributed.worker.daemon` is False) may not
+    start processes: there the runs take the worker's threads."""
+
+    idempotent = True  # registered by every campaign; the workers keep the first one's processes
+
+    def setup(self, worker: Worker) -> None:
+        if current_process().daemon:
+            worker.executors[EXECUTOR] = worker.executors["default"]
+        else:
+            worker.executors[EXECUTOR] = ProcessPoolExecutor(worker.state.nthreads, mp_context=get_context("spawn"))
+
+
+def in_threads(dask_worker: Worker) -> bool:
+    return not isinstance(dask_worker.executors.get(EXECUTOR), ProcessPoolExecutor)
+
+
 def run_on_worker(backend: str, scenario: Scenario, run_id: str, out_dir: str, share: Share,
                   expected: dict[str, str]) -> tuple[Attempted, Sent | None]:
     """One run on a Dask worker: `attempt`'s outcome and the MCAP, if the run left one."""
-    from distributed import get_worker
-
-    if (found := identity()) != expected:
-        raise VersionMismatch(mismatch(get_worker().address, found, expected))
+    if (found := identity()) != expected:  # what this process imported, on the worker's machine
+        raise VersionMismatch(mismatch(f"on {socket.gethostname()}", found, expected))
     shared = share.visible()
     # In the shared directory itself, so that the finished log is moved into place atomically:
     # a resumed campaign never takes a log that a killed worker left half-written for complete.
@@ -142,9 +167,6 @@ def capacity(client: Client, backend: str) -> int:
 
 
 def connect(address: str) -> Client:
-    from distributed import Client
-    from distributed.comm import resolve_address
-
     try:
         # An address that is no address fails here, before a Client exists: one that fails to
         # start on it leaves a loop that its finaliser waits for and then prints a traceback.
@@ -184,6 +206,7 @@ class Cluster:
                 raise ClusterError(f"no worker of the Dask scheduler at {self.address} offers the resource "
                                    f"{RESOURCE!r} that runs over Zenoh take: start workers with "
                                    f'--resources "{RESOURCE}=N" (see the README), or run --inproc')
+            client.register_plugin(RunProcesses(), name=EXECUTOR)
             with marked(out_dir) as share:
                 resources = {RESOURCE: 1} if self.backend == "zenoh" else None
                 pool = ClusterPool(self, client, client.get_executor(pure=False, resources=resources),
@@ -224,8 +247,9 @@ class ClusterPool:
         return self.where.workers or max(1, capacity(self.client, self.where.backend))
 
     def submit(self, run: Run) -> Future:
-        return self.executor.submit(run_on_worker, self.where.backend, run.scenario, run.run_id,
-                                    str(self.out_dir.resolve()), self.share, self.expected)
+        with dask.annotate(executor=EXECUTOR):
+            return self.executor.submit(run_on_worker, self.where.backend, run.scenario, run.run_id,
+                                        str(self.out_dir.resolve()), self.share, self.expected)
 
     def collect(self, run: Run, value: tuple[Attempted, Sent | None]) -> Attempted:
         (result, error, seconds), sent = value
@@ -249,8 +273,12 @@ class ClusterPool:
             lines.append(f"  write the MCAPs into {self.out_dir} directly (a path they share): {', '.join(shared)}")
         if apart:
             lines.append(f"  send the MCAPs back, checked by size and SHA-256: {', '.join(apart)}")
+        if threads := sorted(w for w, yes in self.client.run(in_threads).items() if yes):
+            lines.append("  run in threads, not processes (daemonic workers; start them with "
+                         f"DASK_DISTRIBUTED__WORKER__DAEMON=False): {', '.join(threads)}")
         self.console.print("\n".join(lines), highlight=False, soft_wrap=True)
 
     def summarise(self) -> None:
         self.console.print(f"MCAPs in {self.out_dir}: {self.delivered['written']} written by the workers "
-                           f"(shared path), {self.delivered['sent']} sent back and checked", highlight=False)
+                           f"(shared path), {self.delivered['sent']} sent back and checked",
+                           highlight=False, soft_wrap=True)

@@ -49,10 +49,11 @@ ROOT = os.geteuid() == 0 and shutil.which("ip") is not None and shutil.which("un
 needs_root = pytest.mark.skipif(not ROOT, reason="network and mount namespaces need root, iproute2 and unshare")
 
 
-def start(argv: Sequence[str], log: Path) -> subprocess.Popen:
+def start(argv: Sequence[str], log: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
     """A process in a session of its own, so that killing its group takes all it started."""
     with open(log, "wb") as out:
-        return subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        return subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+                                env={**os.environ, **(env or {})})
 
 
 def stop(proc: subprocess.Popen) -> None:
@@ -75,10 +76,13 @@ def scheduler_address(tmp_path: Path) -> str:
     return json.loads((tmp_path / "scheduler.json").read_text())["address"]
 
 
-def worker(address: str, log: Path, prefix: Sequence[str] = (), zenoh: int = 1, *extra: str) -> subprocess.Popen:
-    """One worker process holding `zenoh` runs over Zenoh at once, as the README starts it."""
-    return start([*prefix, *DASK, "worker", address, "--nworkers", "1", "--nthreads", str(zenoh),
-                  "--resources", f"zenoh={zenoh}", "--dashboard-address", ":0", *extra], log)
+def worker(address: str, log: Path, prefix: Sequence[str] = (), *extra: str,
+           daemonic: bool = False) -> subprocess.Popen:
+    """One worker process holding one run over Zenoh at a time, as the README starts it (not
+    daemonic, so that its runs go to processes of their own; `daemonic`: as Dask starts it)."""
+    return start([*prefix, *DASK, "worker", address, "--nworkers", "1", "--nthreads", "1",
+                  "--resources", "zenoh=1", "--dashboard-address", ":0", *extra], log,
+                 {} if daemonic else {"DASK_DISTRIBUTED__WORKER__DAEMON": "False"})
 
 
 def wait_for_workers(address: str, count: int, prefix: Sequence[str] = ()) -> None:
@@ -93,7 +97,7 @@ def loopback_cluster(tmp_path: Path, workers: int = 2, *extra: str) -> Iterator[
     with ExitStack() as stack:
         stack.callback(stop, scheduler(tmp_path))
         address = scheduler_address(tmp_path)
-        procs = [worker(address, tmp_path / f"worker{i}.log", (), 1, *extra) for i in range(workers)]
+        procs = [worker(address, tmp_path / f"worker{i}.log", (), *extra) for i in range(workers)]
         for proc in procs:
             stack.callback(stop, proc)
         wait_for_workers(address, workers)
@@ -129,6 +133,7 @@ def test_a_campaign_on_a_scheduler_and_two_workers_gives_the_local_results(tmp_p
         again = campaign(spec, out, "--scheduler", address)
     assert result.exit_code == 0, result.output
     assert f"Dask scheduler {address}" in result.stderr and "2 workers, 2 runs at a time" in result.stderr
+    assert "run in threads" not in result.stderr
     assert "4 written by the workers (shared path), 0 sent back" in result.stderr
     assert values(rows, out) == values(read_csv(local / "results.csv"), local)
     assert [r["status"] for r in rows] == ["done"] * 4 and all(complete(Path(r["mcap"])) for r in rows)
@@ -196,7 +201,8 @@ def test_workers_of_another_version_are_refused_naming_both(tmp_path: Path, prel
     assert not list((tmp_path / "out" / "runs").glob("*.mcap"))
 
 
-@pytest.mark.parametrize("argv", [["campaign", "SPEC", "--scheduler", "ADDRESS"], ["reproduce", "paper", "--out", "OUT"]])
+@pytest.mark.parametrize("argv", [["campaign", "SPEC", "--scheduler", "ADDRESS"],
+                                  ["reproduce", "paper", "--out", "OUT"]])
 def test_an_unreachable_scheduler_is_one_line_naming_it(tmp_path: Path, argv: list[str]) -> None:
     address = f"tcp://127.0.0.1:{free_port()}"  # nobody listens there
     spec = write(tmp_path, FOUR, "four.toml")
@@ -251,7 +257,8 @@ def test_a_campaign_over_two_worker_hosts_brings_every_mcap_back(tmp_path: Path)
         scheduler_address(tmp_path)
         for i, (host, hub_address) in enumerate(leaves):
             prefix = ["ip", "netns", "exec", host.netns, *HIDING, str(out)]
-            stack.callback(stop, worker(f"tcp://{hub_address}:8786", tmp_path / f"worker{i}.log", prefix))
+            stack.callback(stop, worker(f"tcp://{hub_address}:8786", tmp_path / f"worker{i}.log", prefix,
+                                        daemonic=True))
         address = f"tcp://{leaves[0][1]}:8786"
         wait_for_workers(address, 2, on_hub)
         result = subprocess.run([*on_hub, sys.executable, "-m", "ctm.cli", "campaign", str(spec), "--out", str(out),
@@ -259,6 +266,7 @@ def test_a_campaign_over_two_worker_hosts_brings_every_mcap_back(tmp_path: Path)
     assert result.returncode == 0, result.stderr
     assert "send the MCAPs back, checked by size and SHA-256: tcp://10.214." in result.stderr
     assert "0 written by the workers (shared path), 2 sent back and checked" in result.stderr
+    assert "run in threads, not processes (daemonic workers" in result.stderr  # as Dask starts them
     rows = read_csv(out / "results.csv")
     assert values(rows, out) == values(read_csv(tmp_path / "local" / "results.csv"), tmp_path / "local")
     assert all(complete(Path(r["mcap"])) for r in rows)

@@ -1,0 +1,84 @@
+"""Campaign throughput: runs per minute in this machine's process pool and through a Dask cluster of
+the same cores, measured in the same run.
+
+The cluster is a Dask LocalCluster laid out as the README starts a machine's worker: one worker
+process whose threads and `zenoh` resource hold as many runs as the local pool runs at once
+(`default_workers`). Both run the same campaign (paper-2link, PM and OB over seeds) into fresh out
+directories, alternating for --rounds rounds so that whatever else loads the machine falls on both.
+Per run it reports the run's own wall time where it ran (`seconds` in results.csv) and what each
+way adds on top of it (wall time × runs at a time / runs − that).
+
+    python benchmarks/campaign.py [--runs 8] [--seconds 2] [--rounds 2] [--inproc]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import dask
+from distributed import LocalCluster
+from rich.console import Console
+
+from ctm.campaign import Local, Outcome, Where, default_workers, execute_all, load_campaign
+from ctm.cluster import RESOURCE, Cluster
+
+
+def campaign_file(folder: Path, runs: int, seconds: float) -> Path:
+    path = folder / "bench.toml"
+    path.write_text(f'base = "paper-2link"\nseeds = {max(1, runs // 2)}\n[set]\nduration = {seconds}\n'
+                    '[grid]\n"control.method" = ["PM", "OB"]\n')
+    return path
+
+
+def timed_round(spec: Path, out: Path, where: Where) -> tuple[float, list[Outcome]]:
+    runs = load_campaign(str(spec)).runs
+    start = time.perf_counter()
+    outcomes = execute_all(runs, out / "runs", where, Console(stderr=True, quiet=True))
+    return time.perf_counter() - start, outcomes
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=8, help="runs per campaign (PM and OB over runs/2 seeds)")
+    parser.add_argument("--seconds", type=float, default=2.0, help="simulated duration of each run")
+    parser.add_argument("--rounds", type=int, default=2, help="local and cluster campaigns, alternating")
+    parser.add_argument("--inproc", action="store_true", help="plant and controller in one process, no Zenoh")
+    args = parser.parse_args()
+    backend = "inproc" if args.inproc else "zenoh"
+    slots = default_workers(backend)
+    figures: dict[str, list[tuple[float, list[Outcome]]]] = {"local": [], "cluster": []}
+    # As the README starts workers: not daemonic, so that the runs go to processes of their own.
+    with tempfile.TemporaryDirectory() as tmp, dask.config.set({"distributed.worker.daemon": False}), \
+            LocalCluster(n_workers=1, threads_per_worker=slots, resources={RESOURCE: slots},
+                         dashboard_address=":0") as cluster:
+        spec = campaign_file(Path(tmp), args.runs, args.seconds)
+        ways: dict[str, Where] = {"local": Local(backend, slots),
+                                  "cluster": Cluster(cluster.scheduler_address, backend)}
+        for i in range(args.rounds):
+            for name, where in ways.items():
+                figures[name].append(timed_round(spec, Path(tmp) / f"{name}-{i}", where))
+    report(figures, backend, slots, args)
+
+
+def report(figures: dict[str, list[tuple[float, list[Outcome]]]], backend: str, slots: int, args) -> None:
+    print(f"paper-2link campaigns of {args.runs} runs × {args.seconds:g} s, {backend}, {slots} runs at a time, "
+          f"{args.rounds} rounds alternating:")
+    rates = {}
+    for name, rounds in figures.items():
+        failed = sum(o.status != "done" for _, outcomes in rounds for o in outcomes)
+        wall = sum(w for w, _ in rounds)
+        count = sum(len(outcomes) for _, outcomes in rounds)
+        rates[name] = 60 * count / wall
+        own = statistics.mean(o.seconds for _, outcomes in rounds for o in outcomes)
+        per_round = ", ".join(f"{60 * len(o) / w:.1f}" for w, o in rounds)
+        print(f"  {name:8} {rates[name]:6.1f} runs/min (rounds: {per_round}); per run {own:.2f} s where it ran "
+              f"+ {wall * slots / count - own:.2f} s around it" + (f"; {failed} NOT DONE" if failed else ""))
+    print(f"  cluster / local: {rates['cluster'] / rates['local']:.2f}")
+
+
+if __name__ == "__main__":
+    main()

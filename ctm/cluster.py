@@ -203,9 +203,10 @@ class Cluster:
             expected = identity()
             check_workers(client, expected)
             if capacity(client, self.backend) == 0:
-                raise ClusterError(f"no worker of the Dask scheduler at {self.address} offers the resource "
-                                   f"{RESOURCE!r} that runs over Zenoh take: start workers with "
-                                   f'--resources "{RESOURCE}=N" (see the README), or run --inproc')
+                needs = (f" that offers the resource {RESOURCE!r} runs over Zenoh take (start workers with "
+                         f'--resources "{RESOURCE}=N", see the README, or run --inproc)' if self.backend == "zenoh"
+                         else "")
+                raise ClusterError(f"the Dask scheduler at {self.address} has no worker{needs}")
             client.register_plugin(RunProcesses(), name=EXECUTOR)
             with marked(out_dir) as share:
                 resources = {RESOURCE: 1} if self.backend == "zenoh" else None

@@ -216,6 +216,16 @@ def test_an_unreachable_scheduler_is_one_line_naming_it(tmp_path: Path, argv: li
     assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
 
 
+def test_a_scheduler_without_workers_for_zenoh_runs_is_refused(tmp_path: Path) -> None:
+    proc, spec = scheduler(tmp_path), write(tmp_path, FOUR, "four.toml")
+    try:
+        result = campaign(spec, tmp_path / "out", "--scheduler", scheduler_address(tmp_path))
+    finally:
+        stop(proc)
+    assert result.exit_code == 2 and result.stderr.count("\n") == 1, result.output
+    assert "has no worker that offers the resource 'zenoh'" in result.stderr
+
+
 @contextmanager
 def star(workers: int) -> Iterator[tuple[Host, list[tuple[Host, str]]]]:
     """A host for the scheduler and `workers` hosts, each on a veth link of its own to it; yields

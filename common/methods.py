@@ -128,6 +128,20 @@ class Observer:
         self.h = np.stack([o.h for o in joints])
         self.h_nu = np.array([o.h_nu for o in joints])
         self.l = np.stack([o.l for o in joints])
+        self.tick = self._one_map()
+
+    def _one_map(self) -> np.ndarray:
+        """`correct` for every joint at once as one matrix W: x̂_k = W [x̂_{k−1}; ν_{k−1}; q_k], with
+        x̂ flattened joint by joint. Substituting the residual, x̂_k = (M − L H) x̂_{k−1} + (N − L h) ν_{k−1}
+        + L q_k per joint: one product on the 1 kHz path instead of a dozen small ones."""
+        dof, size = self.m.shape[0], self.size
+        w = np.zeros((dof * size, dof * size + 2 * dof))
+        for j in range(dof):
+            rows = slice(j * size, (j + 1) * size)
+            w[rows, rows] = self.m[j] - np.outer(self.l[j], self.h[j])
+            w[rows, dof * size + j] = self.n[j] - self.l[j] * self.h_nu[j]
+            w[rows, dof * size + dof + j] = self.l[j]
+        return w
 
     def initial(self, q0, observer_q0):
         state = np.zeros((q0.size, self.size))
@@ -141,8 +155,8 @@ class Observer:
         return state, residual
 
     def update(self, state, q, dq, nu_prev):
-        state, _ = self.correct(state, q, nu_prev)
-        return self.read(state)
+        stacked = np.concatenate((state.ravel(), nu_prev, q))
+        return self.read((self.tick @ stacked).reshape(state.shape))
 
     def restart(self, state, q, dq):
         state = state.copy()
@@ -150,8 +164,9 @@ class Observer:
         return self.read(state)
 
     def read(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(state, q̂, v̂, u_ψ); q̂ and v̂ are views of a state that is never changed in place."""
         u_psi = -state[:, 2] if self.size == 3 else np.zeros(state.shape[0])
-        return state, state[:, 0].copy(), state[:, 1].copy(), u_psi
+        return state, state[:, 0], state[:, 1], u_psi
 
 
 def cdl_filter(lp: float, lv: float, kv: float, gamma: float) -> tuple[np.ndarray, np.ndarray]:

@@ -46,7 +46,7 @@ def scenario_reference(trace: Trace) -> np.ndarray:
     """q_d at every tick of the trace, recomputed from the scenario: what the run had to track,
     whatever the controller says it tracked."""
     reference = reference_of(trace.scenario, robot_of(trace.scenario))
-    return np.array([reference.sample(t)[0] for t in trace.t])
+    return reference.table(trace.t)[0]
 
 
 def evaluate(trace: Trace, steady_window: float | None = None, complete: bool = True) -> dict:

@@ -111,7 +111,9 @@ class Control(Spec):
 class Clock(Spec):
     mode: Literal["lockstep", "realtime"] = "lockstep"
     rate: Annotated[float, Meta(gt=0.0, le=100_000.0)] = 1000.0  # [Hz]
-    delay: Annotated[int, Meta(ge=0)] = 0  # lockstep: ticks between Torque k and its application; realtime is always 1
+    # lockstep: ticks between Torque k and its application (the gain check's matrices grow with it);
+    # realtime is always 1
+    delay: Annotated[int, Meta(ge=0, le=100)] = 0
 
 
 class Gateway(Spec):

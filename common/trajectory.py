@@ -22,15 +22,20 @@ class Reference:
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q_d, q̇_d, q̈_d) at time t."""
+        q_d, dq_d, ddq_d = self.table(np.array([t], dtype=float))
+        return q_d[0], dq_d[0], ddq_d[0]
+
+    def table(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q_d, q̇_d, q̈_d) at every time of `t`, each of shape (len(t), joints)."""
+        t = np.asarray(t, dtype=float)[:, None]
         delta = self.target - self.start
         if self.kind == "hold":
-            zero = np.zeros_like(self.start)
-            return self.start.copy(), zero, zero.copy()
+            zero = np.zeros((t.shape[0], self.start.size))
+            return self.start + zero, zero, zero.copy()
         if self.kind == "quintic":
-            s, ds, dds = _quintic(min(max(t / self.duration, 0.0), 1.0))
-            if t >= self.duration:
-                ds = dds = 0.0
-            return self.start + delta * s, delta * ds / self.duration, delta * dds / self.duration**2
+            s, ds, dds = _quintic(np.clip(t / self.duration, 0.0, 1.0))
+            moving = t < self.duration
+            return self.start + delta * s, delta * ds * moving / self.duration, delta * dds * moving / self.duration**2
         if self.kind == "exponential":
             lam = 1.0 / self.time_constant
             x = lam * t
@@ -43,7 +48,7 @@ class Reference:
         raise ValueError(f"unknown trajectory kind {self.kind!r}")
 
 
-def _quintic(s: float) -> tuple[float, float, float]:
+def _quintic(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """10s³ − 15s⁴ + 6s⁵ and its derivatives in s."""
     return (
         10 * s**3 - 15 * s**4 + 6 * s**5,

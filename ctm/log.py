@@ -1,8 +1,9 @@
 """One MCAP per run: JSON messages with JSON Schemas (so Foxglove plots `q[0]`), the scenario and
 software versions as metadata, and at the end the count of messages received per channel.
 
-The writer ends a chunk every `flush_every` messages, so a recorder that is killed loses at most
-that many; the reader then falls back to streaming up to the last complete chunk and says how far
+The writer ends a chunk once it holds `flush_every` messages, at the next State (ticks arrive
+State first, so a chunk holds whole ticks and a lost one loses whole ticks): a recorder that is
+killed loses about that many; the reader then falls back to streaming up to the last complete chunk and says how far
 it got (truncated, a warning). Damage is a problem line each, and the rest is still read: a chunk
 that does not decompress or fails its CRC is skipped (the others are found through the summary's
 chunk index, or one after the other in a truncated file) with the ticks it took; a message that
@@ -93,13 +94,13 @@ class LogWriter:
         """Append one message (publish time: when it arrived; by default its log time); returns its
         JSON, for whoever else wants to show it (a live view)."""
         data = self._encoder.encode(message)
+        if kind == "state" and self._since_flush >= self.flush_every:
+            self.flush()
         self._writer.add_message(self._channels[kind], log_time=log_time_ns, data=data,
                                  publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
                                  sequence=self.counts[kind])
         self.counts[kind] += 1
         self._since_flush += 1
-        if self._since_flush >= self.flush_every:
-            self.flush()
         return data
 
     def flush(self) -> None:

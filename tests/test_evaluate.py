@@ -60,9 +60,9 @@ def test_truncated_log_is_evaluated_up_to_its_last_chunk_with_a_warning(log: Pat
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) * 2 // 3])
     result = cli("evaluate", str(cut), "--json")
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == 3, result.output  # evaluated, and a run cut short is not ok
     metrics, = json_lines(result.stdout)
-    assert 0 < metrics["steps"] < 300
+    assert 0 < metrics["steps"] < 300 and metrics["outcome"] == "aborted" and "truncated" in metrics["reason"]
     assert "truncated" in metrics["warning"] and f"read {metrics['steps']} ticks" in metrics["warning"]
     assert "warning:" in result.stderr and "truncated" in result.stderr
 

@@ -16,9 +16,12 @@ KEYS = {"method", "steps", "rms_tracking_error", "steady_state_error", "rms_velo
 
 
 def run_json(*args: str) -> dict:
+    """The run's metrics; its outcome may be `degraded` (CV on panda6: the gateway rate-clamps most of
+    its noisy torques), which exits 3 and is still a run."""
     result = runner.invoke(app, ["run", *args, "--inproc", "--json"])
-    assert result.exit_code == 0, result.output
-    return json.loads(result.stdout)
+    metrics = json.loads(result.stdout)
+    assert result.exit_code == (0 if metrics["outcome"] == "ok" else 3), result.output
+    return metrics
 
 
 def test_json_has_the_documented_keys_per_joint():

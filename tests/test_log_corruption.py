@@ -39,9 +39,12 @@ def chunks(path: Path) -> list[ChunkIndex]:
         return sorted(make_reader(f).get_summary().chunk_indexes, key=lambda i: i.chunk_start_offset)
 
 
-def ticks_in(index: ChunkIndex) -> range:
-    """The ticks a chunk holds: in lockstep a message's log time is its tick's time (1 ms a tick)."""
-    return range(round(index.message_start_time / 1e6), round(index.message_end_time / 1e6) + 1)
+def ticks_in(index: ChunkIndex, log: Path) -> range:
+    """The ticks a chunk of `log` (or of a copy) holds: a message's log time is tick 0's time (that of
+    the start Event, the log's first message) plus its tick's time, 1 ms a tick."""
+    origin = chunks(log)[0].message_start_time
+    last = min(round((index.message_end_time - origin) / 1e6), TICKS - 1)  # the end Event comes at t = 1 s
+    return range(round((index.message_start_time - origin) / 1e6), last + 1)
 
 
 def flipped(log: Path, out: Path, at: int, count: int = 1) -> Path:
@@ -73,7 +76,7 @@ def test_a_chunk_that_does_not_decompress_is_skipped_and_the_others_read(log: Pa
     second = chunks(log)[1]
     data_at = second.chunk_start_offset + second.chunk_length - second.compressed_size  # the data ends the record
     bad = flipped(log, tmp_path / "zstd.mcap", data_at, 4)  # zstd's frame magic
-    lost = ticks_in(second)
+    lost = ticks_in(second, log)
     damaged = read_log(bad)
     assert damaged.problems == [f"{bad}: chunk 2 does not decompress (error determining content size from frame "
                                 f"header): ticks {lost[0]} to {lost[-1]} lost"]
@@ -85,7 +88,7 @@ def test_bytes_flipped_inside_compressed_data_never_go_unnoticed(log: Path, tmp_
     # zstd decompresses many such flips without a word (the writer stores no zstd checksum): the
     # chunk's CRC is what catches them, and the whole chunk is dropped rather than read wrong.
     second = chunks(log)[1]
-    lost = set(ticks_in(second))
+    lost = set(ticks_in(second, log))
     for offset in range(1000, second.compressed_size, 20000):
         bad = flipped(log, tmp_path / "flip.mcap", second.chunk_start_offset + second.chunk_length - offset)
         problem, = read_log(bad).problems
@@ -96,16 +99,16 @@ def test_bytes_flipped_inside_compressed_data_never_go_unnoticed(log: Path, tmp_
 
 def test_a_chunk_whose_crc_fails_is_skipped(log: Path, tmp_path: Path) -> None:
     bad, crc = crc_flipped(log, tmp_path / "crc.mcap", 3)
-    lost = ticks_in(chunks(log)[2])
+    lost = ticks_in(chunks(log)[2], log)
     assert read_log(bad).problems == [f"{bad}: chunk 3 {crc}: ticks {lost[0]} to {lost[-1]} lost"]
     assert ticks(bad) == set(range(TICKS)) - set(lost)
 
 
 def test_the_last_chunk_lost_is_all_ticks_from_its_first_on(log: Path, tmp_path: Path) -> None:
-    last_ticks = [i for i in chunks(log) if ticks_in(i)[-1] == TICKS - 1][0]
+    last_ticks = [i for i in chunks(log) if ticks_in(i, log)[-1] == TICKS - 1][0]
     number = chunks(log).index(last_ticks) + 1
     bad, crc = crc_flipped(log, tmp_path / "last.mcap", number)
-    first = ticks_in(last_ticks)[0]
+    first = ticks_in(last_ticks, log)[0]
     assert read_log(bad).problems == [f"{bad}: chunk {number} {crc}: ticks from {first} on lost"]
     assert ticks(bad) == set(range(first))
 
@@ -132,7 +135,7 @@ def test_undecodable_messages_are_named_by_channel_and_tick_and_the_rest_is_read
     damaged = read_log(bad)
     assert damaged.problems == [
         f"{bad}: /telemetry message of tick 500 does not decode (Object missing required field `q_d`); skipped",
-        f"{bad}: /state message at index 600 (log time 600000000 ns) does not decode "
+        f"{bad}: /state message at index 600 (log time {chunks(log)[0].message_start_time + 600_000_000} ns) does not decode "
         "(JSON is malformed: invalid character (byte 0)); skipped",
     ]
     assert damaged.complete and ticks(bad) == set(range(TICKS)) - {500, 600}  # the 399 ticks after them too
@@ -143,7 +146,7 @@ def test_a_truncated_log_is_read_up_to_its_last_complete_chunk_and_is_not_damage
     third = chunks(log)[2]
     short = cut(log, tmp_path / "cut.mcap", third.chunk_start_offset + third.chunk_length // 2)
     truncated = read_log(short)
-    last = ticks_in(chunks(log)[1])[-1]
+    last = ticks_in(chunks(log)[1], log)[-1]
     assert not truncated.complete and truncated.problems == []
     assert truncated.warning == (f"{short}: log is truncated (the recorder did not finish it); read {last + 1} ticks "
                                  f"up to t = {last / 1000:.3f} s of 1 s")
@@ -154,10 +157,10 @@ def test_a_truncated_log_still_has_its_chunks_checked_one_by_one(log: Path, tmp_
     bad, crc = crc_flipped(log, tmp_path / "crc.mcap", 2)
     short = cut(bad, tmp_path / "cut.mcap", chunks(log)[3].chunk_start_offset)  # chunks 1 to 3 whole
     damaged = read_log(short)
-    lost = ticks_in(chunks(log)[1])
+    lost = ticks_in(chunks(log)[1], log)
     assert damaged.problems == [f"{short}: chunk 2 {crc}: ticks {lost[0]} to {lost[-1]} lost"]
     assert not damaged.complete and "log is truncated" in damaged.warning
-    assert ticks(short) == set(range(ticks_in(chunks(log)[2])[-1] + 1)) - set(lost)
+    assert ticks(short) == set(range(ticks_in(chunks(log)[2], log)[-1] + 1)) - set(lost)
 
 
 def test_a_damaged_summary_is_one_line_and_every_chunk_is_still_read(log: Path, tmp_path: Path) -> None:
@@ -181,24 +184,25 @@ def test_the_cli_prints_one_line_per_problem_exits_2_and_evaluates_what_it_read(
     assert ran.returncode == 2 and "Traceback" not in ran.stderr
     assert ran.stderr.splitlines() == [
         f"error: {damage}",
-        f"error: {messages}: /truth message at index 10 (log time 10000000 ns) does not decode "
-        "(Expected `object`, got `array`); skipped",
+        f"error: {messages}: /truth message at index 10 (log time {chunks(log)[0].message_start_time + 10_000_000} ns) "
+        "does not decode (Expected `object`, got `array`); skipped",
         f"warning: {read_log(short).warning}",
         f"error: {nothing}: chunk 1 {first_crc}: ticks from 0 on lost",
         f"error: {nothing}: the run holds no tick with both a State and a Telemetry message",
     ]
     results = [json.loads(line) for line in ran.stdout.splitlines()]
-    assert [r["steps"] for r in results] == [TICKS - len(ticks_in(chunks(log)[1])), TICKS - 1,
-                                             ticks_in(chunks(log)[1])[-1] + 1]
+    assert [r["steps"] for r in results] == [TICKS - len(ticks_in(chunks(log)[1], log)), TICKS - 1,
+                                             ticks_in(chunks(log)[1], log)[-1] + 1]
     assert results[0]["problems"] == [damage] and "problems" not in results[2]
     truncated = CliRunner().invoke(app, ["evaluate", str(short), str(log)])
-    assert truncated.exit_code == 0 and truncated.stderr.startswith("warning:") and truncated.stderr.count("\n") == 1
+    # Not damaged, so not exit 2; cut short, so its outcome is aborted: exit 3.
+    assert truncated.exit_code == 3 and truncated.stderr.startswith("warning:") and truncated.stderr.count("\n") == 1
 
 
 def test_report_exits_2_with_one_line_per_problem_and_reports_what_it_read(log: Path, tmp_path: Path) -> None:
     bad, crc = crc_flipped(log, tmp_path / "crc.mcap", 2)
     result = CliRunner().invoke(app, ["report", str(bad), "--out", str(tmp_path / "report")])
-    lost = ticks_in(chunks(log)[1])
+    lost = ticks_in(chunks(log)[1], log)
     assert result.exit_code == 2
     assert result.stderr.splitlines() == [f"error: {bad}: chunk 2 {crc}: ticks {lost[0]} to {lost[-1]} lost"]
     report = (tmp_path / "report" / "report.md").read_text()
@@ -213,7 +217,7 @@ def test_a_resumed_campaign_sets_a_damaged_log_aside_to_run_it_again(log: Path, 
     _, crc = crc_flipped(log, path, 1)
     console = Console(file=io.StringIO())
     assert reuse(run, tmp_path, console) is None  # so it is run again
-    lost = ticks_in(chunks(log)[0])
+    lost = ticks_in(chunks(log)[0], log)
     assert console.file.getvalue().splitlines() == [
         f"warning: {path}: chunk 1 {crc}: ticks {lost[0]} to {lost[-1]} lost; kept as {path.name}.damaged, "
         f"running {run.run_id} again"]

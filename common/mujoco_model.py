@@ -75,11 +75,15 @@ def load_mujoco(name: str, **mismatch) -> mujoco.MjModel:
     return build_spec(name, **mismatch).compile()
 
 
+DEFAULT_SUBSTEPS = 4  # MuJoCo's RK4 steps per tick unless the scenario says otherwise
+
+
 class MujocoPlant:
     """(q, q̇) of a MuJoCo model, advanced one tick with the torque held, by MuJoCo's RK4."""
 
-    def __init__(self, model: mujoco.MjModel, q0: np.ndarray, dq0: np.ndarray, period: float, substeps: int,
+    def __init__(self, model: mujoco.MjModel, q0: np.ndarray, dq0: np.ndarray, period: float, substeps: int | None,
                  viscous: np.ndarray, coulomb: np.ndarray) -> None:
+        substeps = DEFAULT_SUBSTEPS if substeps is None else substeps
         if substeps < 1:
             raise ValueError(f"plant.substeps must be at least 1, got {substeps}")
         self.model = model

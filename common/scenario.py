@@ -105,7 +105,7 @@ class Gateway(Spec):
 
 class Plant(Spec):
     engine: Literal["pinocchio", "mujoco"] = "pinocchio"  # mujoco: an independent engine, its own friction
-    substeps: int = 4  # RK4 steps per tick
+    substeps: int | None = None  # steps per tick; None: the engine's (Pinocchio 1, halved where needed; MuJoCo 4 RK4)
 
 
 class Scenario(Spec):

@@ -1,47 +1,108 @@
 """Plant integration accuracy, friction, disturbances and sensors."""
 
 import numpy as np
+import pinocchio as pin
 import pytest
+from scipy.integrate import solve_ivp
 
+import common.plant as plant_module
 from common.disturbance import KINDS, disturbance_table
 from common.plant import Friction, RigidBodyPlant
 from common.robots import load_robot
+from common.scenario import load_scenario
 from common.sensors import Encoder, Tachometer
+from common.setup import plant_of, robot_of
+
+TICKS, PERIOD = 300, 1e-3
+BOUND = 1e-6  # a tenth of the Panda encoder's count, in q and in q̇
 
 
-def final_state(robot_name: str, substeps: int, ticks: int = 300):
-    robot = load_robot(robot_name)
-    friction = Friction(np.full(robot.dof, 0.1), np.full(robot.dof, 0.2), 0.05)
-    plant = RigidBodyPlant(robot, friction, robot.q_home + 0.3, np.full(robot.dof, 0.5), 1e-3, substeps)
-    for k in range(ticks):
-        plant.advance(np.sin(0.01 * k) * np.ones(robot.dof))
+def case(name: str):
+    """(robot, friction, q0, q̇0, torque per tick): the smooth cases the RK4 plant was tested on
+    (ε = 0.05, f_c = 0.2), and paper-panda6's true arm and friction (ε = 0.01, f_c up to 0.8) with
+    gravity held and torques that reverse the joints (stick-slip) or that keep them at rest."""
+    k = np.arange(TICKS)
+    if name.startswith("smooth"):
+        robot = load_robot(name.split()[1])
+        friction = Friction(np.full(robot.dof, 0.1), np.full(robot.dof, 0.2), 0.05)
+        return robot, friction, robot.q_home + 0.3, np.full(robot.dof, 0.5), np.sin(0.01 * k)[:, None] * np.ones(robot.dof)
+    scenario = load_scenario("paper-panda6")
+    true = plant_of(scenario, robot_of(scenario))
+    held = true.robot.gravity(true.q)
+    if name == "stick-slip":
+        torques = held + np.sin(2 * np.pi * 2.0 * PERIOD * k[:, None] + np.arange(true.robot.dof))
+    else:  # below the Coulomb level, a new value each tick: the fast friction mode kicked every tick
+        torques = held + np.random.default_rng(0).uniform(-0.3, 0.3, (TICKS, true.robot.dof)) * true.friction.coulomb
+    return true.robot, true.friction, true.q, np.zeros(true.robot.dof), torques
+
+
+def reference(robot, friction, q0, dq0, torques) -> np.ndarray:
+    """(q, q̇) after the ticks by scipy's DOP853 at rtol = atol = 1e-12 (within 1e-11 of itself at 1e-11)."""
+    model, data, n = robot.model, robot.model.createData(), robot.dof
+    y = np.concatenate([q0, dq0])
+    for tau in torques:
+        def rhs(_t: float, y: np.ndarray, tau=tau) -> np.ndarray:
+            return np.concatenate([y[n:], pin.aba(model, data, y[:n], y[n:], tau + friction.torque(y[n:]))])
+        y = solve_ivp(rhs, (0.0, PERIOD), y, method="DOP853", rtol=1e-12, atol=1e-12).y[:, -1]
+    return y
+
+
+def simulated(robot, friction, q0, dq0, torques, substeps=None) -> np.ndarray:
+    plant = RigidBodyPlant(robot, friction, q0, dq0, PERIOD, substeps)
+    for tau in torques:
+        plant.advance(tau)
     return np.concatenate([plant.q, plant.dq])
 
 
-@pytest.mark.parametrize("robot", ["two-link", "panda6"])
-def test_rk4_converges_at_fourth_order_and_the_default_step_is_accurate(robot):
-    reference = final_state(robot, 64)
-    errors = [np.max(np.abs(final_state(robot, n) - reference)) for n in (1, 2, 4)]
-    # Halving the step divides the error by ~16 (fourth order) until round-off.
-    assert errors[0] / errors[1] > 10 and errors[1] / errors[2] > 10
-    # The default, 4 sub-steps per 1 ms tick, is within a tenth of the Panda encoder's count.
-    assert errors[2] < 1e-6
+CASES = ["smooth two-link", "smooth panda6", "stick-slip", "held"]
+_references = {}
+
+
+def error(name: str, substeps=None) -> float:
+    c = case(name)
+    if name not in _references:
+        _references[name] = reference(*c)
+    return np.max(np.abs(simulated(*c, substeps) - _references[name]))
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_the_default_step_is_within_a_tenth_of_an_encoder_count_of_a_fine_reference(name):
+    # The RK4 plant (4 sub-steps) this replaced was at 1.4e-5 on stick-slip and 2.0e-6 on held.
+    assert error(name) < BOUND
+
+
+@pytest.mark.parametrize("name, substeps", [("smooth two-link", (1, 2)), ("held", (1, 2, 4))])
+def test_steps_converge_at_fourth_order_without_halving(name, substeps, monkeypatch):
+    monkeypatch.setattr(plant_module, "TOLERANCE", np.inf)
+    errors = [error(name, n) for n in substeps]
+    # Halving the step divides the error by ~16, with the stiff friction (held) as without.
+    assert all(coarse / fine > 10 for coarse, fine in zip(errors, errors[1:]))
+
+
+def test_halving_where_the_estimate_asks_is_what_resolves_stick_slip(monkeypatch):
+    assert error("stick-slip") < BOUND
+    monkeypatch.setattr(plant_module, "TOLERANCE", np.inf)
+    assert error("stick-slip", 1) > 1e3 * BOUND  # one step per tick through every velocity reversal
+
+
+def test_the_same_inputs_give_the_same_bits():
+    runs = [simulated(*case("stick-slip")) for _ in range(2)]
+    assert np.array_equal(runs[0], runs[1])
 
 
 def test_free_swing_conserves_energy_without_friction():
     robot = load_robot("two-link")
     none = Friction(np.zeros(2), np.zeros(2))
-    plant = RigidBodyPlant(robot, none, np.array([1.0, -0.5]), np.zeros(2), 1e-3, 4)
+    plant = RigidBodyPlant(robot, none, np.array([1.0, -0.5]), np.zeros(2), PERIOD)
 
     def energy() -> float:
         q, dq = plant.q, plant.dq
-        import pinocchio as pin
         return 0.5 * dq @ robot.mass(q) @ dq + pin.computePotentialEnergy(robot.model, robot.data, q)
 
     e0 = energy()
     for _ in range(2000):
         plant.advance(np.zeros(2))
-    assert abs(energy() - e0) < 1e-8 * max(1.0, abs(e0))
+    assert abs(energy() - e0) < 1e-11 * max(1.0, abs(e0))  # 1.5e-13 here; explicit Euler drifts by 8e-3
 
 
 def test_friction_opposes_motion():

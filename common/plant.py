@@ -3,13 +3,14 @@ the torque held (zero-order hold).
 
 The smoothed Coulomb friction f_c·tanh(q̇/ε) makes the equations stiff where a joint is nearly at
 rest: on paper-panda6 (ε = 0.01 rad/s) its slope f_c/ε through M⁻¹ gives time constants down to
-0.25 ms, and a steady arm sits there. An explicit method has to resolve them; this one solves them
-exactly instead. Each step is exponential time differencing (Cox & Matthews' ETDRK4, J. Comput. Phys.
-176, 2002) with the friction's linearisation at the step's start, −M⁻¹D, as the linear part: in the
-M-orthonormal modes of D x = λ M x (LAPACK's dsygv) it is diagonal, and its φ-functions are
-scalar (scipy's hyp1f1). Everything else, the rigid-body dynamics and the friction's departure from
-its tangent, is sampled by ABA at four stages. Where a velocity crosses the tanh band within a
-step, that departure is large: a step whose error estimate exceeds `TOLERANCE` is halved.
+0.25 ms, a steady arm sits there, and every new torque kicks that fast motion. An explicit method
+has to resolve it; this one solves it exactly instead. Each step is exponential time differencing
+(Cox & Matthews' ETDRK4, J. Comput. Phys. 176, 2002) whose linear part is the friction's
+linearisation at the step's start with q̇ = v: in the M-orthonormal modes of D x = λ M x (LAPACK's
+dsygv) each mode is a scalar system, solved exactly through φ-functions (scipy's hyp1f1), q included.
+Everything else, the rigid-body dynamics and the friction's departure from its tangent, is sampled
+by ABA at four stages. Where a velocity crosses the tanh band within a step that departure is
+large: a step whose error estimate exceeds `TOLERANCE` is halved.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 from scipy.linalg import blas, lapack
-from scipy.special import exprel, hyp1f1
+from scipy.special import hyp1f1
 
 from common.robots import Robot
 
@@ -27,13 +28,22 @@ DEFAULT_SUBSTEPS = 1
 TOLERANCE = 1e-6  # [rad/s]: estimated velocity error of one step; above it the step is halved
 MAX_HALVINGS = 6  # at most 64 steps where one was asked for
 
-# ₁F₁(1; k+1; z) = k!·φ_k(z), k = 1, 2, 3: exact at z = 0 and accurate for every z ≤ 0.
-_PHI_B = np.array([[2.0], [3.0], [4.0]])
-# Rows: the weights, per step h, of N(y₀), N(a) + N(b) and N(c) in ETDRK4's update and of
-# N(a) + N(b) − N(y₀) − N(c) in the error estimate (the update minus the second-order
-# e^{−hΛ}y₀ + hφ₁N(y₀) + hφ₂(N(c) − N(y₀))), from the rows ₁F₁(1; k+1; −hΛ). In terms of φ_k:
-# (φ₁ − 3φ₂ + 4φ₃), 2(φ₂ − 2φ₃), (4φ₃ − φ₂) and (2φ₂ − 4φ₃).
-_WEIGHTS = np.array([[1.0, -3.0, 4.0], [0.0, 2.0, -4.0], [0.0, -1.0, 4.0], [0.0, 2.0, -4.0]]) * [1.0, 0.5, 1.0 / 6.0]
+# Rows of ₁F₁(1; k+1; x) = k!·φ_k(x), exact at x = 0 and accurate for every x ≤ 0: φ₁(z/2), then
+# φ₁ … φ₄ at z, z = −hλ.
+_PHI_K = np.array([[2.0], [2.0], [3.0], [4.0], [5.0]])
+_PHI_AT = np.array([[0.5], [1.0], [1.0], [1.0], [1.0]])
+# ETDRK4's coefficients from those rows (the 1/k! folded in), each times h^power: the stages'
+# (h/2)φ₁(z/2); the update's hφ₁ (of w₀ into r), h²(φ₂ − 3φ₃ + 4φ₄), 2h²(φ₃ − 2φ₄), h²(4φ₄ − φ₃)
+# (of n(y₀), n(a) + n(b), n(c) into r) and h(φ₁ − 3φ₂ + 4φ₃), 2h(φ₂ − 2φ₃), h(4φ₃ − φ₂) (into w).
+# 2h(φ₂ − 2φ₃) is also the error estimate's weight: the update minus the second-order
+# e^{z}w₀ + hφ₁n(y₀) + hφ₂(n(c) − n(y₀)) is 2h(φ₂ − 2φ₃)(n(a) + n(b) − n(y₀) − n(c)).
+_COEFFICIENTS = np.array([
+    [0.5, 0, 0, 0, 0],
+    [0, 1, 0, 0, 0],
+    [0, 0, 0.5, -0.5, 1 / 6], [0, 0, 0, 1 / 3, -1 / 6], [0, 0, 0, -1 / 6, 1 / 6],
+    [0, 1, -1.5, 2 / 3, 0], [0, 0, 1, -2 / 3, 0], [0, 0, -0.5, 2 / 3, 0],
+])
+_POWERS = np.array([[1], [1], [2], [2], [2], [1], [1], [1]])
 
 
 @dataclass(frozen=True)
@@ -68,8 +78,7 @@ class RigidBodyPlant:
         n, inv_eps = robot.dof, 1.0 / friction.smoothing
         # What a step reads, bound once (a tick has ~100 small-array operations; lookups add up).
         self._constants = (robot.model, robot.data, n, friction.viscous, friction.coulomb, inv_eps,
-                           friction.viscous + friction.coulomb * inv_eps, friction.coulomb * inv_eps,
-                           np.zeros((n, n)), np.zeros(2 * n))
+                           friction.viscous + friction.coulomb * inv_eps, friction.coulomb * inv_eps, np.zeros((n, n)))
 
     def advance(self, tau: np.ndarray) -> None:
         """Integrate [t, t + T) with the joint torque `tau` (commanded plus external) held."""
@@ -89,10 +98,10 @@ class RigidBodyPlant:
 
     def _step(self, q0: np.ndarray, v0: np.ndarray, tau: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, float]:
         """One ETDRK4 step of h: (q, q̇) at its end and the estimated velocity error."""
-        model, data, n, viscous, coulomb, inv_eps, slope_at_rest, coulomb_eps, slope, rates = self._constants
-        # The friction's slope D = −∂τ_f/∂q̇ at v0 and the modes X of −M⁻¹D: XᵀMX = I, M⁻¹D = XΛX⁻¹,
-        # X⁻¹ = XᵀM. The state y = (q, w), w = X⁻¹q̇ the modal velocity, obeys ẏ = −diag(0, Λ)y + N(y)
-        # with N = (q̇, X⁻¹q̈ + Λw); q̇ = v has no linear part, so its weights are those at Λ = 0, RK4's.
+        model, data, n, viscous, coulomb, inv_eps, slope_at_rest, coulomb_eps, slope = self._constants
+        # The friction's slope D = −∂τ_f/∂q̇ at v0 and the modes X: XᵀMX = I, M⁻¹D = XΛX⁻¹, X⁻¹ = XᵀM.
+        # In them, q − q0 = Xr and q̇ = Xw with ṙ = w, ẇ = −Λw + n(q, q̇), n = X⁻¹q̈ + Λw: the linear
+        # part is scalar per mode, and n is what ABA samples.
         t0 = np.tanh(inv_eps * v0)
         slope.flat[:: n + 1] = slope_at_rest - coulomb_eps * (t0 * t0)
         mass = pin.crba(model, data, q0)  # upper triangle, all dsygv and dsymm read
@@ -100,28 +109,27 @@ class RigidBodyPlant:
         if info:
             raise np.linalg.LinAlgError(f"dsygv failed ({info}): mass matrix not positive definite at q = {q0}")
         inverse = blas.dsymm(1.0, mass, modes).T
-        rates[n:] = lam
 
-        def rate(y: np.ndarray, v: np.ndarray) -> np.ndarray:
-            """N at y, given v = Xw; the torque is τ + Friction.torque(v)."""
-            accel = pin.aba(model, data, y[:n], v, tau - viscous * v - coulomb * np.tanh(inv_eps * v))
-            return np.concatenate((v, inverse @ accel)) + rates * y
+        def rate(q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """(q̇, n) at (q, Xw); the torque is τ + Friction.torque(q̇)."""
+            v = modes @ w
+            accel = pin.aba(model, data, q, v, tau - viscous * v - coulomb * np.tanh(inv_eps * v))
+            return v, inverse @ accel + lam * w
 
-        z = -h * rates
-        half = 0.5 * z
-        decay, half_decay, half_gain = np.exp(z), np.exp(half), (0.5 * h) * exprel(half)  # (h/2)·φ₁(z/2)
-        w0, w1, w2, we = (h * _WEIGHTS) @ hyp1f1(1.0, _PHI_B, z)
-        # Cox & Matthews' stages a, b (both at h/2) and c (at h).
-        y0 = np.concatenate((q0, inverse @ v0))
-        n0 = rate(y0, v0)
-        base = half_decay * y0
-        ya = base + half_gain * n0
-        na = rate(ya, modes @ ya[n:])
-        yb = base + half_gain * na
-        nb = rate(yb, modes @ yb[n:])
-        yc = half_decay * ya + half_gain * (2.0 * nb - n0)
-        nc = rate(yc, modes @ yc[n:])
+        z = -h * lam
+        gain, drift, r0_, r1_, r2_, w0_, w1_, w2_ = (_COEFFICIENTS @ hyp1f1(1.0, _PHI_K, _PHI_AT * z)) * h ** _POWERS
+        decay, half_decay = np.exp(z), np.exp(0.5 * z)
+        # Cox & Matthews' stages a, b (both at h/2) and c (at h); their q by RK4's weights (they only
+        # feed ABA), the step's q by the exact ones.
+        w0 = inverse @ v0
+        n0 = inverse @ pin.aba(model, data, q0, v0, tau - viscous * v0 - coulomb * t0) + lam * w0
+        base = half_decay * w0
+        wa = base + gain * n0
+        va, na = rate(q0 + (0.5 * h) * v0, wa)
+        vb, nb = rate(q0 + (0.5 * h) * va, base + gain * na)
+        _, nc = rate(q0 + h * vb, half_decay * wa + gain * (2.0 * nb - n0))
         nab = na + nb
-        y1 = decay * y0 + w0 * n0 + w1 * nab + w2 * nc
-        error = np.abs(modes @ (we * (nab - n0 - nc))[n:]).max()
-        return y1[:n], modes @ y1[n:], error
+        r1 = drift * w0 + r0_ * n0 + r1_ * nab + r2_ * nc
+        w1 = decay * w0 + w0_ * n0 + w1_ * nab + w2_ * nc
+        error = np.abs(modes @ (w1_ * (nab - n0 - nc))).max()
+        return q0 + modes @ r1, modes @ w1, error

@@ -102,7 +102,7 @@ def test_free_swing_conserves_energy_without_friction():
     e0 = energy()
     for _ in range(2000):
         plant.advance(np.zeros(2))
-    assert abs(energy() - e0) < 1e-11 * max(1.0, abs(e0))  # 1.5e-13 here; explicit Euler drifts by 8e-3
+    assert abs(energy() - e0) < 1e-11 * max(1.0, abs(e0))  # 1.4e-13 here; explicit Euler drifts by 8e-3
 
 
 def test_friction_opposes_motion():

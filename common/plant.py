@@ -28,22 +28,28 @@ DEFAULT_SUBSTEPS = 1
 TOLERANCE = 1e-6  # [rad/s]: estimated velocity error of one step; above it the step is halved
 MAX_HALVINGS = 6  # at most 64 steps where one was asked for
 
-# Rows of ₁F₁(1; k+1; x) = k!·φ_k(x), exact at x = 0 and accurate for every x ≤ 0: φ₁(z/2), then
-# φ₁ … φ₄ at z, z = −hλ.
-_PHI_K = np.array([[2.0], [2.0], [3.0], [4.0], [5.0]])
-_PHI_AT = np.array([[0.5], [1.0], [1.0], [1.0], [1.0]])
-# ETDRK4's coefficients from those rows (the 1/k! folded in), each times h^power: the stages'
-# (h/2)φ₁(z/2); the update's hφ₁ (of w₀ into r), h²(φ₂ − 3φ₃ + 4φ₄), 2h²(φ₃ − 2φ₄), h²(4φ₄ − φ₃)
-# (of n(y₀), n(a) + n(b), n(c) into r) and h(φ₁ − 3φ₂ + 4φ₃), 2h(φ₂ − 2φ₃), h(4φ₃ − φ₂) (into w).
-# 2h(φ₂ − 2φ₃) is also the error estimate's weight: the update minus the second-order
-# e^{z}w₀ + hφ₁n(y₀) + hφ₂(n(c) − n(y₀)) is 2h(φ₂ − 2φ₃)(n(a) + n(b) − n(y₀) − n(c)).
+# Rows of ₁F₁(1; k+1; x) = k!·φ_k(x), exact at x = 0 and accurate for every x ≤ 0 (φ₀ = eˣ): φ₀, φ₁
+# at z/2, then φ₀ … φ₄ at z, z = −hλ.
+_PHI_K = np.array([[1.0], [2.0], [1.0], [2.0], [3.0], [4.0], [5.0]])
+_PHI_AT = np.array([[0.5], [0.5], [1.0], [1.0], [1.0], [1.0], [1.0]])
+# ETDRK4's coefficients from those rows (the 1/k! folded in), each times h^power. The stages'
+# φ₀(z/2) and (h/2)φ₁(z/2); then the weights of w₀, n(y₀), n(a) + n(b), n(c) in the step's r:
+# hφ₁, h²(φ₂ − 3φ₃ + 4φ₄), 2h²(φ₃ − 2φ₄), h²(4φ₄ − φ₃); in its w: φ₀, h(φ₁ − 3φ₂ + 4φ₃),
+# 2h(φ₂ − 2φ₃), h(4φ₃ − φ₂); and in the error estimate, the w update minus the second-order
+# φ₀w₀ + hφ₁n(y₀) + hφ₂(n(c) − n(y₀)): 0, −e, e, −e with e = 2h(φ₂ − 2φ₃).
+_ERROR = [0, 0, 0, 0, 1, -2 / 3, 0]  # e from the rows
 _COEFFICIENTS = np.array([
-    [0.5, 0, 0, 0, 0],
-    [0, 1, 0, 0, 0],
-    [0, 0, 0.5, -0.5, 1 / 6], [0, 0, 0, 1 / 3, -1 / 6], [0, 0, 0, -1 / 6, 1 / 6],
-    [0, 1, -1.5, 2 / 3, 0], [0, 0, 1, -2 / 3, 0], [0, 0, -0.5, 2 / 3, 0],
+    [1, 0, 0, 0, 0, 0, 0], [0, 0.5, 0, 0, 0, 0, 0],
+    [0, 0, 0, 1, 0, 0, 0], [0, 0, 0, 0, 0.5, -0.5, 1 / 6], [0, 0, 0, 0, 0, 1 / 3, -1 / 6], [0, 0, 0, 0, 0, -1 / 6, 1 / 6],
+    [0, 0, 1, 0, 0, 0, 0], [0, 0, 0, 1, -1.5, 2 / 3, 0], [0, 0, 0, 0, 1, -2 / 3, 0], [0, 0, 0, 0, -0.5, 2 / 3, 0],
+    [0] * 7, np.negative(_ERROR), _ERROR, np.negative(_ERROR),
 ])
-_POWERS = np.array([[1], [1], [2], [2], [2], [1], [1], [1]])
+_POWERS = np.array([[0], [1], [1], [2], [2], [2], [0], [1], [1], [1], [1], [1], [1], [1]])
+
+
+def _scaled(h: float) -> tuple[np.ndarray, np.ndarray]:
+    """The coefficients times h^power, and where the φ rows are taken, per λ (−h/2 or −h)."""
+    return _COEFFICIENTS * h ** _POWERS, -h * _PHI_AT
 
 
 @dataclass(frozen=True)
@@ -76,16 +82,17 @@ class RigidBodyPlant:
         self.period = period
         self.substeps = substeps
         n, inv_eps = robot.dof, 1.0 / friction.smoothing
-        # What a step reads, bound once (a tick has ~100 small-array operations; lookups add up).
+        # What a step reads, bound once (a step is some 70 small-array operations; lookups add up).
         self._constants = (robot.model, robot.data, n, friction.viscous, friction.coulomb, inv_eps,
                            friction.viscous + friction.coulomb * inv_eps, friction.coulomb * inv_eps, np.zeros((n, n)))
+        self._h = period / substeps
+        self._scaled = _scaled(self._h)  # for the steps not halved
 
     def advance(self, tau: np.ndarray) -> None:
         """Integrate [t, t + T) with the joint torque `tau` (commanded plus external) held."""
-        h = self.period / self.substeps
         q, dq = self.q, self.dq
         for _ in range(self.substeps):
-            q, dq = self._integrate(q, dq, tau, h, MAX_HALVINGS)
+            q, dq = self._integrate(q, dq, tau, self._h, MAX_HALVINGS)
         self.q, self.dq = q, dq
 
     def _integrate(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, h: float,
@@ -116,9 +123,9 @@ class RigidBodyPlant:
             accel = pin.aba(model, data, q, v, tau - viscous * v - coulomb * np.tanh(inv_eps * v))
             return v, inverse @ accel + lam * w
 
-        z = -h * lam
-        gain, drift, r0_, r1_, r2_, w0_, w1_, w2_ = (_COEFFICIENTS @ hyp1f1(1.0, _PHI_K, _PHI_AT * z)) * h ** _POWERS
-        decay, half_decay = np.exp(z), np.exp(0.5 * z)
+        scaled, at = self._scaled if h == self._h else _scaled(h)
+        coefficients = scaled @ hyp1f1(1.0, _PHI_K, at * lam)
+        half_decay, gain = coefficients[0], coefficients[1]
         # Cox & Matthews' stages a, b (both at h/2) and c (at h); their q by RK4's weights (they only
         # feed ABA), the step's q by the exact ones.
         w0 = inverse @ v0
@@ -128,8 +135,7 @@ class RigidBodyPlant:
         va, na = rate(q0 + (0.5 * h) * v0, wa)
         vb, nb = rate(q0 + (0.5 * h) * va, base + gain * na)
         _, nc = rate(q0 + h * vb, half_decay * wa + gain * (2.0 * nb - n0))
-        nab = na + nb
-        r1 = drift * w0 + r0_ * n0 + r1_ * nab + r2_ * nc
-        w1 = decay * w0 + w0_ * n0 + w1_ * nab + w2_ * nc
-        error = np.abs(modes @ (w1_ * (nab - n0 - nc))).max()
-        return q0 + modes @ r1, modes @ w1, error
+        # The step's r, its w and the error estimate's w, each a weighted sum of these, then q − q0, q̇, error.
+        terms = np.array((w0, n0, na + nb, nc))
+        step = np.einsum("kij,ij->kj", coefficients[2:].reshape(3, 4, -1), terms) @ modes.T
+        return q0 + step[0], step[1], np.abs(step[2]).max()

@@ -11,7 +11,6 @@ from common.plant import Friction, RigidBodyPlant
 from common.robots import load_robot
 from common.scenario import load_scenario
 from common.sensors import Encoder, Tachometer
-from common.setup import plant_of, robot_of
 
 TICKS, PERIOD = 300, 1e-3
 BOUND = 1e-6  # a tenth of the Panda encoder's count, in q and in q̇
@@ -26,14 +25,16 @@ def case(name: str):
         robot = load_robot(name.split()[1])
         friction = Friction(np.full(robot.dof, 0.1), np.full(robot.dof, 0.2), 0.05)
         return robot, friction, robot.q_home + 0.3, np.full(robot.dof, 0.5), np.sin(0.01 * k)[:, None] * np.ones(robot.dof)
-    scenario = load_scenario("paper-panda6")
-    true = plant_of(scenario, robot_of(scenario))
-    held = true.robot.gravity(true.q)
+    m = load_scenario("paper-panda6").mismatch
+    nominal = load_robot("panda6")
+    robot = nominal.perturbed(np.array(m.inertia_scale), m.payload_mass, np.array(m.payload_com))
+    friction = Friction(np.array(m.viscous), np.array(m.coulomb), m.coulomb_smoothing)
+    held = robot.gravity(nominal.q_home)
     if name == "stick-slip":
-        torques = held + np.sin(2 * np.pi * 2.0 * PERIOD * k[:, None] + np.arange(true.robot.dof))
+        torques = held + np.sin(2 * np.pi * 2.0 * PERIOD * k[:, None] + np.arange(robot.dof))
     else:  # below the Coulomb level, a new value each tick: the fast friction mode kicked every tick
-        torques = held + np.random.default_rng(0).uniform(-0.3, 0.3, (TICKS, true.robot.dof)) * true.friction.coulomb
-    return true.robot, true.friction, true.q, np.zeros(true.robot.dof), torques
+        torques = held + np.random.default_rng(0).uniform(-0.3, 0.3, (TICKS, robot.dof)) * friction.coulomb
+    return robot, friction, nominal.q_home, np.zeros(robot.dof), torques
 
 
 def reference(robot, friction, q0, dq0, torques) -> np.ndarray:

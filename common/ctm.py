@@ -39,19 +39,19 @@ class Output:
 class Applied(NamedTuple):
     """What a State says the drive did over the last tick (see messages.State)."""
 
-    tau: np.ndarray  # empty: the drive cannot say
+    tau: list[float]  # empty: the drive cannot say
     seq: int  # the Torque it came from, −1: none
     how: str  # State.applied_as
     safe: bool  # the gateway holds the drive in its safe state now
 
 
 class Sent(NamedTuple):
-    """A command as sent, with the model terms it was computed with."""
+    """A command as sent, with the state it was computed at (to map a clamped torque back to ν)."""
 
     nu: np.ndarray
-    tau: np.ndarray
-    mass: np.ndarray
-    nonlinear: np.ndarray
+    tau: list[float]
+    q: np.ndarray
+    v_hat: np.ndarray
 
 
 def command(gains: Gains, q: np.ndarray, v_hat: np.ndarray, u_psi: np.ndarray,
@@ -63,7 +63,7 @@ def command(gains: Gains, q: np.ndarray, v_hat: np.ndarray, u_psi: np.ndarray,
 
 class ComputedTorque:
     def __init__(self, robot: Robot, reference: Reference, estimate: Estimate, gains: Gains,
-                 q0: np.ndarray, observer_q0: np.ndarray) -> None:
+                 q0: np.ndarray, observer_q0: np.ndarray, ticks: int, period: float) -> None:
         self.robot = robot
         self.reference = reference
         self.estimate = estimate
@@ -71,29 +71,36 @@ class ComputedTorque:
         self.state = estimate.initial(np.asarray(q0, float), np.asarray(observer_q0, float))
         self.sent: dict[int, Sent] = {}
         self.zero = np.zeros(robot.dof)
+        # The run's reference at its ticks t_k = k·T, sampled once: a look-up on the 1 kHz path.
+        self.period = period
+        self.table = reference.table(np.arange(ticks) * period)
+
+    def reference_at(self, seq: int, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if 0 <= seq < len(self.table[0]) and t == seq * self.period:
+            return self.table[0][seq], self.table[1][seq], self.table[2][seq]
+        return self.reference.sample(t)
 
     def applied_command(self, applied: Applied, q: np.ndarray) -> np.ndarray:
         """The acceleration command ν that the applied torque amounts to in the nominal model."""
-        if applied.how == "initial" or applied.tau.size == 0:
+        if applied.how == "initial" or not applied.tau:
             return self.zero  # gravity compensation held before the first Torque, or a brake: ν = 0
         sent = self.sent.get(applied.seq)
-        if sent is not None and np.array_equal(sent.tau, applied.tau):
+        if sent is not None and sent.tau == applied.tau:
             return sent.nu
-        if sent is None:  # the safe state's torque: in the terms of the current position, at rest
-            return np.linalg.solve(self.robot.mass(q), applied.tau - self.robot.nonlinear(q, self.zero))
-        return np.linalg.solve(sent.mass, applied.tau - sent.nonlinear)
+        # Clamped (in the terms it was computed with), or the safe state's (of the position now, at rest).
+        at, v_hat = (q, self.zero) if sent is None else (sent.q, sent.v_hat)
+        tau = np.asarray(applied.tau, dtype=float)
+        return np.linalg.solve(self.robot.mass(at), tau - self.robot.nonlinear(at, v_hat))
 
     def step(self, seq: int, t: float, q: np.ndarray, dq: np.ndarray | None, applied: Applied) -> Output:
-        q = np.asarray(q, dtype=float)
         if applied.safe:
             self.state, q_hat, v_hat, u_psi = self.estimate.restart(self.state, q, dq)
         else:
             nu_prev = self.applied_command(applied, q)
             self.state, q_hat, v_hat, u_psi = self.estimate.update(self.state, q, dq, nu_prev)
-        q_d, dq_d, ddq_d = self.reference.sample(t)
+        q_d, dq_d, ddq_d = self.reference_at(seq, t)
         u, nu = command(self.gains, q, v_hat, u_psi, q_d, dq_d, ddq_d)
-        mass, nonlinear = self.robot.mass(q), self.robot.nonlinear(q, v_hat)
-        tau = mass @ nu + nonlinear
-        self.sent[seq] = Sent(nu, tau, mass, nonlinear)
+        tau = self.robot.inverse_dynamics(q, v_hat, nu)  # M(q) ν + V(q, v̂) + G(q), by RNEA
+        self.sent[seq] = Sent(nu, tau.tolist(), q, v_hat)
         self.sent.pop(seq - KEPT, None)
         return Output(tau, q_d, dq_d, q_hat, v_hat, u, u_psi)

@@ -94,7 +94,7 @@ class PlantSide:
 
 
 def applied_of(state: State) -> Applied:
-    return Applied(np.asarray(state.applied, dtype=float), state.applied_seq, state.applied_as, state.safe)
+    return Applied(state.applied, state.applied_seq, state.applied_as, state.safe)
 
 
 class ControllerSide:

@@ -118,6 +118,10 @@ class Robot:
         """V(q, v) + G(q): Coriolis, centrifugal and gravity torques."""
         return pin.nonLinearEffects(self.model, self.data, q, v).copy()
 
+    def inverse_dynamics(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """M(q) a + V(q, v) + G(q), by the recursive Newton–Euler algorithm: one call for the torque."""
+        return pin.rnea(self.model, self.data, q, v, a).copy()
+
     def gravity(self, q: np.ndarray) -> np.ndarray:
         return pin.computeGeneralizedGravity(self.model, self.data, q).copy()
 

@@ -87,7 +87,8 @@ def controller_of(scenario: Scenario, robot: Robot | None = None) -> ComputedTor
     estimate = make_estimate(scenario.control.method, gains, scenario.period, scenario.control.discretisation)
     q0 = initial_q(scenario, robot)
     observer_q0 = q0 if scenario.initial.observer == "measured" else np.zeros(robot.dof)
-    return ComputedTorque(robot, reference_of(scenario, robot), estimate, gains, q0, observer_q0)
+    return ComputedTorque(robot, reference_of(scenario, robot), estimate, gains, q0, observer_q0, scenario.steps,
+                          scenario.period)
 
 
 def _mismatch_of(scenario: Scenario, dof: int) -> dict:

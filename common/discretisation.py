@@ -17,25 +17,34 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import control
 import numpy as np
-from scipy.linalg import expm
 
 
 def integrator_chain(order: int, period: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact ZOH model (A, B) of `order` states [q, q̇(, d)] driven by acceleration."""
-    a = np.zeros((order, order))
-    b = np.zeros((order, 1))
-    a[0, 1] = 1.0
-    b[1, 0] = 1.0
+    """Exact ZOH model (A, B) of `order` states [q, q̇(, d)] driven by acceleration.
+
+    The chain's matrix is nilpotent, so its exponential is a finite sum: with the input as one
+    more (constant) state, exp([[A_c, B_c], [0, 0]] T) = I + X T + X² T²/2 + X³ T³/6 exactly."""
+    block = np.eye(order + 1, k=1)  # q̇ = v, v̇ = ν + d (or ν), ḋ = 0: the input enters the velocity
     if order == 3:
-        a[1, 2] = 1.0
-    # The block-exponential gives A and B at once: expm([[A, B], [0, 0]] T).
-    block = np.zeros((order + 1, order + 1))
-    block[:order, :order] = a
-    block[:order, order:] = b
-    phi = expm(block * period)
+        block[1, 2], block[1, 3], block[2, 3] = 1.0, 1.0, 0.0
+    phi, term = np.eye(order + 1), np.eye(order + 1)
+    for power in range(1, order + 1):
+        term = term @ block * (period / power)
+        phi = phi + term
     return phi[:order, :order], phi[:order, order:]
+
+
+def acker(a: np.ndarray, b: np.ndarray, poles: np.ndarray) -> np.ndarray:
+    """Ackermann's formula for a single-input pair: K with eig(A − B K) = `poles`,
+    K = [0 … 0 1] [B, AB, …, Aⁿ⁻¹B]⁻¹ p(A). What python-control's `acker` computes (the tests check
+    them against each other); written out so that a service need not load python-control and
+    SciPy's signal processing, a hundred megabytes, for one 3 × 3 solve."""
+    n = a.shape[0]
+    reachability = np.hstack([np.linalg.matrix_power(a, k) @ b for k in range(n)])
+    coefficients = np.real(np.poly(poles))
+    p_of_a = sum(c * np.linalg.matrix_power(a, n - k) for k, c in enumerate(coefficients))
+    return np.linalg.solve(reachability.T, np.eye(n)[-1])[None, :] @ p_of_a
 
 
 @dataclass(frozen=True)
@@ -73,5 +82,5 @@ def sampled_observer(gains: list[float], period: float, method: str = "exact") -
         raise ValueError(f"unknown discretisation {method!r}: use 'exact' or 'euler'")
     z_poles = np.exp(np.roots(np.concatenate([[1.0], gains])) * period)
     # Poles of A − L C A: dual placement on the pair (Aᵀ, (C A)ᵀ).
-    l = np.real(np.asarray(control.acker(a.T, (c @ a).T, z_poles))).reshape(order)
+    l = acker(a.T, (c @ a).T, z_poles).reshape(order)
     return SampledObserver(a, b[:, 0], (c @ a)[0], float((c @ b)[0, 0]), l)

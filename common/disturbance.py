@@ -7,7 +7,6 @@ once from its seed: the same scenario and seed give the same τ_d in every proce
 from __future__ import annotations
 
 import numpy as np
-from scipy import signal
 
 KINDS = ("none", "constant", "step", "sinusoids", "noise")
 
@@ -40,6 +39,8 @@ def disturbance_table(
         # Equal amplitudes summing to one: the bound holds whatever the phases.
         shape = waves.sum(axis=2) / freqs.size
     elif kind == "noise":
+        from scipy import signal  # only this family needs it
+
         white = rng.standard_normal((steps, dof))
         b, a = signal.butter(2, min(bandwidth * 2.0 * period, 0.99))
         filtered = signal.lfilter(b, a, white, axis=0)

@@ -28,7 +28,6 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from scipy import signal
 
 from common.discretisation import sampled_observer
 
@@ -184,6 +183,8 @@ class ConventionalDualLoop:
     sampled Ψ is rescaled to the DC gain that the sampled observer needs (`dc_gain`)."""
 
     def __init__(self, gains: Gains, period: float, discretisation: str = "exact") -> None:
+        from scipy import signal  # CDL only: the other methods' services need not load it
+
         self.observer = Observer([gains.lp, gains.lv], period, discretisation)
         gamma = gains.lpsi if gains.cdl_gamma is None else gains.cdl_gamma
         filters = []

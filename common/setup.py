@@ -15,7 +15,6 @@ from common.ctm import ComputedTorque
 from common.disturbance import disturbance_table
 from common.gateway import Gateway, Limits
 from common.methods import Gains, make_estimate
-from common.plant import Friction, RigidBodyPlant
 from common.robots import Robot, load_robot
 from common.scenario import Scenario, ScenarioError, per_joint
 from common.sensors import Encoder, Tachometer
@@ -24,6 +23,7 @@ from common.trajectory import Reference
 
 if TYPE_CHECKING:
     from common.mujoco_model import MujocoPlant
+    from common.plant import RigidBodyPlant
 
 
 def robot_of(scenario: Scenario) -> Robot:
@@ -109,6 +109,8 @@ def physics_of(scenario: Scenario, nominal: Robot, engine: str) -> RigidBodyPlan
 
         model = load_mujoco(scenario.robot, **mismatch)
         return MujocoPlant(model, q0, dq0, scenario.period, scenario.plant.substeps, viscous, coulomb)
+    from common.plant import Friction, RigidBodyPlant  # SciPy's special functions: the simulator's alone
+
     return RigidBodyPlant(nominal.perturbed(**mismatch), Friction(viscous, coulomb, m.coulomb_smoothing), q0, dq0,
                           scenario.period, scenario.plant.substeps)
 

@@ -211,17 +211,18 @@ def leave_after_the_recorder(node: Node) -> None:
 
 
 def serve(node: Node, plant: PlantSide, progress: Progress, peer_timeout: float) -> None:
-    """The run, from the start Event to the closing one."""
+    """The run: the drive enabled, the start Event, the ticks, the closing Event."""
     scenario, out = plant.scenario, Outputs(node)
     channels = [kind for kind in TICK_KINDS if kind != "truth" or plant.drive.has_truth]
     realtime = scenario.clock.mode == "realtime"
     if realtime:
         sys.setswitchinterval(SWITCH_S)
         tighten_timer_slack()
-    start = time.perf_counter_ns() + round(scenario.period * 1e9)  # tick 0, a period from now
-    wall = start + time.time_ns() - time.perf_counter_ns()
-    node.event(0.0, "start", f"{plant.steps} ticks, {scenario.clock.mode}", 0, wall_ns=wall, channels=channels)
     try:
+        plant.drive.enable()  # in here: a drive that cannot start (a servo off the bus) aborts the run, named
+        start = time.perf_counter_ns() + round(scenario.period * 1e9)  # tick 0, a period from now
+        wall = start + time.time_ns() - time.perf_counter_ns()
+        node.event(0.0, "start", f"{plant.steps} ticks, {scenario.clock.mode}", 0, wall_ns=wall, channels=channels)
         loop = (run_realtime(node, plant, out, progress, start) if realtime
                 else run_lockstep(node, plant, out, progress, peer_timeout))
     except (PeerError, Stopped, DriveFault) as err:
@@ -246,7 +247,6 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, peer_timeout: float
             node.announce()
             node.wait_for(("controller", "recorder"), peer_timeout)
             node.required = frozenset({"controller", "recorder"})
-            drive.enable()
             try:
                 serve(node, plant, Progress(plant.steps, progress), peer_timeout)
             except DriveFault:

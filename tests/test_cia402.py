@@ -156,7 +156,8 @@ class Servos(Process):
             time.sleep(0.001)
 
 
-def test_the_drive_resets_the_fault_enables_with_the_first_torque_quick_stops_and_names_a_silent_node() -> None:
+def test_the_drive_resets_the_fault_enables_quick_stops_re_arms_and_names_a_silent_node() -> None:
+    """Against the emulator process, without Zenoh: the drive's calls as the runtime makes them."""
     with Servos([*RATE]) as servos:
         drive = Cia402Drive(load_scenario("paper-2link", servos.sets))
         try:
@@ -172,6 +173,10 @@ def test_the_drive_resets_the_fault_enables_with_the_first_torque_quick_stops_an
             drive.hold()
             drive.read()
             assert [node.state for node in drive.nodes] == [QUICK_STOP] * 2
+            drive.enable()  # a re-arm: nothing to step, the next torque takes the servos on again
+            drive.write(np.array([1.0, 0.0]))
+            drive.read()
+            assert [node.state for node in drive.nodes] == [ENABLED] * 2
             servos.pause()
             try:
                 with pytest.raises(TimeoutError, match=r"TxPDO1_node1 \(COB-ID 0x181\), TxPDO2_node1 .* not received "
@@ -185,8 +190,8 @@ def test_the_drive_resets_the_fault_enables_with_the_first_torque_quick_stops_an
     assert reading.dq is not None and np.all(np.isfinite(reading.dq))
     for node in (1, 2):
         for change in ("FAULT -> SWITCH ON DISABLED (fault reset)", "SWITCHED ON -> OPERATION ENABLED",
-                       "OPERATION ENABLED -> QUICK STOP ACTIVE",
-                       "QUICK STOP ACTIVE -> SWITCH ON DISABLED"):  # close()
+                       "OPERATION ENABLED -> QUICK STOP ACTIVE", "QUICK STOP ACTIVE -> OPERATION ENABLED",
+                       "OPERATION ENABLED -> SWITCH ON DISABLED"):  # the last: close()
             assert f"node {node}: {change}" in said, said
 
 

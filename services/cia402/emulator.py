@@ -4,7 +4,7 @@ project's simulator behind them, on the other end of a python-can bus.
     python -m services.cia402.emulator SCENARIO --channel GROUP [--port PORT] [--set FIELD=VALUE …]
 
 All the servos of an arm are in one process, since its joints are coupled through its dynamics.
-Each is a SDO server with the dictionary of services/cia402/dictionary.py, which a master maps
+Each is an SDO server with the dictionary of services/cia402/dictionary.py, which a master maps
 and configures like a real servo's. On each SYNC, in canopen's notifier thread: every servo takes
 in the RPDOs received since the last SYNC and steps its power state machine with their
 controlword (services/cia402/power.py); then it samples the arm and sends its TPDOs; then the
@@ -180,8 +180,8 @@ class Emulator:
 
 class Process:
     """The emulator as a child process on a udp_multicast bus of its own (a random group, a free
-    port), as tests and benchmarks run it: `sets` are the run's overrides (clock.rate, …), and
-    `sets` after construction also put a drive on the same bus. Ready once constructed."""
+    port), as tests and benchmarks run it. `sets` are the run's overrides (clock.rate, …); once
+    constructed (and ready), `self.sets` holds them with the bus's, for the run's drive."""
 
     def __init__(self, scenario: str, sets: list[str]) -> None:
         group = ".".join(["239", *(str(random.randrange(1, 255)) for _ in range(3))])

@@ -206,11 +206,13 @@ def test_a_node_that_does_not_answer_is_named() -> None:
         servos.stop()
 
 
-def measured_velocities(mcap: Path) -> np.ndarray:
+def measured_velocities(mcap: Path) -> dict[int, list[float]]:
+    """Each State's dq by its seq, from the MCAP (the trace of a drive without truth has none)."""
     from mcap.reader import make_reader
 
     with open(mcap, "rb") as f:
-        return np.array([msgspec.json.decode(m.data)["dq"] for _, _, m in make_reader(f).iter_messages(["/state"])])
+        states = (msgspec.json.decode(m.data) for _, _, m in make_reader(f).iter_messages(["/state"]))
+        return {state["seq"]: state["dq"] for state in states}
 
 
 def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: Path) -> None:
@@ -228,9 +230,10 @@ def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: 
     assert said.count("(fault reset)") == 2 and said.count("SWITCHED ON -> OPERATION ENABLED") == 2
     # The pinocchio drive's steady-state error is ~0.02 and 0.03 rad here; a loaded machine misses more.
     assert max(result["steady_state_error"]) < 0.1, result
-    dq = measured_velocities(Path(result["mcap"]))
-    moving = np.gradient(log.trace.q, 1 / 250, axis=0)
-    assert dq.shape == moving.shape and np.median(np.abs(dq - moving)) < 0.05  # the servos measure velocity
+    measured = measured_velocities(Path(result["mcap"]))
+    dq = np.array([measured[seq] for seq in log.trace.seq])
+    moving = np.gradient(log.trace.q, log.trace.t, axis=0)
+    assert np.median(np.abs(dq - moving)) < 0.05  # the servos measure velocity
 
 
 def test_a_hung_controller_makes_the_drive_quick_stop_and_the_servos_hold(tmp_path: Path) -> None:

@@ -116,6 +116,7 @@ def cycling(network: canopen.Network, nodes: list[BaseNode402], period: float) -
 
 
 def patient(node: BaseNode402) -> BaseNode402:
+    """The node with canopen's timeouts stretched (SDO_TIMEOUT_S, NODE_TIMEOUTS_S)."""
     node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
     for name, seconds in NODE_TIMEOUTS_S.items():
         setattr(node, name, seconds)
@@ -155,8 +156,8 @@ class Cia402Drive(Drive):
         self.joints = robot.joint_names
         self.torque_limit = robot.torque_limit
         gateway = scenario.gateway.torque_limit  # what the gateway will let through, to check the scaling against
-        self.limit = (self.torque_limit if gateway is None
-                      else np.minimum(self.torque_limit, per_joint(gateway, robot.dof, "gateway.torque_limit")))
+        self.passed = (self.torque_limit if gateway is None
+                       else np.minimum(self.torque_limit, per_joint(gateway, robot.dof, "gateway.torque_limit")))
         self.patience = math.ceil(self.settings.options.enable_timeout / self.period)
         self.network: canopen.Network | None = None
         self.nodes: list[BaseNode402] = []
@@ -166,6 +167,8 @@ class Cia402Drive(Drive):
         self.waited = 0
 
     def enable(self) -> None:
+        """The first time, configure the nodes; then take each servo not standing to SWITCHED ON
+        (the module's docstring says why not further)."""
         if self.network is None:
             self._open()
         behind = [node for node in self.nodes if node.state not in STANDING]
@@ -194,7 +197,7 @@ class Cia402Drive(Drive):
         if expected is not None and not np.allclose(self.rated, expected, rtol=0, atol=5e-4):
             raise ScenarioError(f"plant.options.rated_torque: {expected.tolist()} N·m, but the servos' 0x6076 say "
                                 f"{self.rated.tolist()} N·m")
-        if unfit := unfit_rated(self.rated, self.limit):
+        if unfit := unfit_rated(self.rated, self.passed):
             raise ScenarioError(f"the torque limit of joints {unfit} exceeds what 0x6071 expresses (32.767 × the "
                                 f"rated torque {self.rated[unfit].tolist()} N·m): lower gateway.torque_limit")
 
@@ -239,7 +242,7 @@ class Cia402Drive(Drive):
         self._command(ENABLE, to_per_mille(tau, self.rated))
 
     def hold(self) -> None:
-        """Quick stop: each servo stops and holds by its own quick-stop reaction; its torque it does not say."""
+        """Quick stop: each servo stops and holds by its own quick-stop reaction, whose torque is its own (None)."""
         self._command(QUICK_STOP_COMMAND, [0] * len(self.nodes))
 
     def _command(self, controlword: int, per_mille: list[int]) -> None:

@@ -25,10 +25,12 @@ import sys
 import threading
 from typing import Annotated, Literal, Optional
 
+import can
 import msgspec
 import numpy as np
 import typer
 from canopen.node import LocalNode
+from canopen.pdo import PdoMap
 from canopen.sdo import SdoAbortedError
 
 from common.scenario import Scenario, ScenarioError, load_scenario
@@ -88,15 +90,26 @@ class Servo:
         return self.node.object_dictionary[index].decode_raw(self.node.get_data(index, 0))
 
     def take_in(self) -> None:
-        """The values of the RPDOs received since the last SYNC take effect; the controlword steps the state."""
+        """The values of the RPDOs received since the last SYNC take effect (those not received stay
+        as they were); the controlword steps the power state machine."""
         previous = self.value(CONTROLWORD)
         for rpdo in self.node.rpdo.map.values():
-            for var in rpdo if rpdo.enabled else ():
-                try:
-                    self.node.set_data(var.index, var.subindex, var.get_data())
-                except SdoAbortedError as err:
-                    print(f"node {self.node.id}: RPDO value of 0x{var.index:04X} refused: {err}", flush=True)
+            if rpdo.enabled and rpdo.is_received:
+                rpdo.is_received = False
+                self._take(rpdo)
         self.become(next_state(self.state, self.value(CONTROLWORD), previous))
+
+    def _take(self, rpdo: PdoMap) -> None:
+        """An RPDO's values into the dictionary: a frame too short, or a value refused, is one line."""
+        if len(rpdo.data) * 8 < rpdo.length:
+            print(f"node {self.node.id}: {rpdo.name} of {len(rpdo.data)} bytes where {rpdo.length // 8} are mapped: "
+                  "ignored", flush=True)
+            return
+        for var in rpdo:
+            try:
+                self.node.set_data(var.index, var.subindex, var.get_data())
+            except SdoAbortedError as err:
+                print(f"node {self.node.id}: {rpdo.name}'s value of 0x{var.index:04X} refused: {err}", flush=True)
 
     def become(self, state: str, error_code: int = 0) -> None:
         if state == self.state:
@@ -233,14 +246,18 @@ def emulate(
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
-    with realtime_priority(rt_priority) as refused:  # the notifier thread, started here, keeps it
-        emulator = Emulator(chosen, settings)
+    bus = f"{settings.options.interface} {settings.options.channel}"
+    try:
+        with realtime_priority(rt_priority) as refused:  # the notifier thread, started here, keeps it
+            emulator = Emulator(chosen, settings)
+    except (can.CanError, OSError) as err:
+        print(f"emulator: cannot open the bus {bus}: {err}", file=sys.stderr)
+        raise typer.Exit(1)
     try:
         if refused:
             print(f"emulator: SCHED_FIFO refused ({refused}): normal priority", file=sys.stderr)
         ids = ", ".join(map(str, settings.node_ids))
-        print(f"ready: {len(emulator.servos)} servos (nodes {ids}) of {chosen.robot} on {settings.options.interface} "
-              f"{settings.options.channel}, in {FAULT}", flush=True)
+        print(f"ready: {len(emulator.servos)} servos (nodes {ids}) of {chosen.robot} on {bus}, in {FAULT}", flush=True)
         while not stop.wait(0.5):
             pass
     finally:

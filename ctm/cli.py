@@ -15,11 +15,15 @@ from rich.markup import escape
 
 from common.scenario import ScenarioError, builtin_names, load_scenario
 from ctm.serve import serve
+from services.cia402.command import emulate as emulate_cia402
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
 console = Console()
 err_console = Console(stderr=True, soft_wrap=True)  # one line per message, never wrapped
 app.add_typer(serve, name="serve")
+emulate = typer.Typer(no_args_is_help=True, add_completion=False, help="Emulated hardware for a drive to run against.")
+app.add_typer(emulate, name="emulate")
+emulate.command("cia402")(emulate_cia402)
 
 
 class MethodName(str, Enum):
@@ -163,12 +167,12 @@ def show(result: dict, as_json: bool) -> None:
         return
     console.print(metrics_table(result))
     for key, why in result.get("absent", {}).items():
-        console.print(f"{key.replace('_', ' ')}: absent, {why}", highlight=False)
+        console.print(f"{key.replace('_', ' ')}: absent, {why}", highlight=False, soft_wrap=True)
     if result.get("mode") == "realtime" or result.get("deadline_misses"):
         console.print(timing_line(result))
-    console.print(outcome_line(result), highlight=False)
+    console.print(outcome_line(result), highlight=False, soft_wrap=True)
     if result.get("mcap"):
-        console.print(f"log: {result['mcap']}")
+        console.print(f"log: {result['mcap']}", highlight=False, soft_wrap=True)
 
 
 @app.command()

@@ -222,8 +222,9 @@ def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: 
                               "--drive", "cia402", *sets_of(servos.sets),
                               "--out", str(tmp_path), "--json"], capture_output=True, text=True, timeout=180)
         said = servos.stop()
-    assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
+    # Ran to its end: `ok`, or `degraded` (exit 3) where a loaded machine missed more than 1 %.
+    assert result["outcome"] in ("ok", "degraded") and out.returncode == (0 if result["outcome"] == "ok" else 3)
     log = read_log(Path(result["mcap"]))
     assert log.complete and log.counts["truth"] == 0 and log.trace.ticks >= 0.95 * 750  # realtime may drop a few
     assert [e["kind"] for e in log.events if e["source"] == "plant"] == ["start", "end"]

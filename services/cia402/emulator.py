@@ -18,14 +18,11 @@ stdout; "ready" is the first, once the servos listen.
 from __future__ import annotations
 
 import random
-import signal
 import socket
 import subprocess
 import sys
-import threading
-from typing import Annotated, Literal, Optional
+from typing import Literal
 
-import can
 import msgspec
 import numpy as np
 import typer
@@ -33,15 +30,14 @@ from canopen.node import LocalNode
 from canopen.pdo import PdoMap
 from canopen.sdo import SdoAbortedError
 
-from common.scenario import Scenario, ScenarioError, load_scenario
+from common.scenario import Scenario
 from common.setup import robot_of
-from ctm.scheduling import RT_PRIORITY, realtime_priority
 from services.cia402.dictionary import (CONTROLWORD, CST, CYCLE_PERIOD, ERROR_CODE, MODES_DISPLAY,
                                         MODES_OF_OPERATION, POSITION_ACTUAL, RATED_TORQUE, STATUSWORD, SYNC,
                                         TARGET_TORQUE, VELOCITY_ACTUAL, filters, servo_dictionary, servos_hear)
 from services.cia402.power import ENABLED, FAULT, QUICK_STOP, next_state, statusword
 from services.cia402.settings import (Settings, bus_kwargs, default_rated_torque, from_per_mille, new_network,
-                                      settings_of, to_increments)
+                                      to_increments)
 from services.plant_sim.drive import PinocchioSimulator
 
 POWER_ON_FAULT = 0x3220  # DC link undervoltage: what a servo shows that came up before its power stage
@@ -226,43 +222,7 @@ class Process:
             self.proc.communicate()
 
 
-def emulate(
-    scenario: Annotated[str, typer.Argument(help="built-in scenario name or TOML path: the arm, and plant.options")],
-    channel: Annotated[Optional[str], typer.Option(help="the bus channel (sets plant.options.channel)")] = None,
-    port: Annotated[Optional[int], typer.Option(help="udp_multicast's port (sets plant.options.port)")] = None,
-    set_: Annotated[Optional[list[str]], typer.Option("--set", help="FIELD=VALUE override, repeatable")] = None,
-    rt_priority: Annotated[int, typer.Option(
-        "--rt-priority", min=0, max=99, help="SCHED_FIFO priority of the servos' thread (0: normal)")] = RT_PRIORITY,
-) -> None:
-    """Emulated CiA 402 servos of the scenario's arm on a python-can bus, until SIGTERM or SIGINT."""
-    sets = [*(set_ or []), *([f"plant.options.channel={channel}"] if channel else []),
-            *([f"plant.options.port={port}"] if port is not None else [])]
-    try:
-        chosen = load_scenario(scenario, sets)
-        settings = settings_of(chosen, robot_of(chosen).dof)
-    except ScenarioError as err:
-        print(f"emulator: {err}", file=sys.stderr)
-        raise typer.Exit(2)
-    stop = threading.Event()
-    for signum in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(signum, lambda *_: stop.set())
-    bus = f"{settings.options.interface} {settings.options.channel}"
-    try:
-        with realtime_priority(rt_priority) as refused:  # the notifier thread, started here, keeps it
-            emulator = Emulator(chosen, settings)
-    except (can.CanError, OSError) as err:
-        print(f"emulator: cannot open the bus {bus}: {err}", file=sys.stderr)
-        raise typer.Exit(1)
-    try:
-        if refused:
-            print(f"emulator: SCHED_FIFO refused ({refused}): normal priority", file=sys.stderr)
-        ids = ", ".join(map(str, settings.node_ids))
-        print(f"ready: {len(emulator.servos)} servos (nodes {ids}) of {chosen.robot} on {bus}, in {FAULT}", flush=True)
-        while not stop.wait(0.5):
-            pass
-    finally:
-        emulator.close()
-
-
 if __name__ == "__main__":
+    from services.cia402.command import emulate
+
     typer.run(emulate)

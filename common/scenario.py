@@ -70,13 +70,13 @@ class Disturbance(Spec):
     start: NonNegative = 0.0  # step: onset time [s]
     frequencies: list[Positive] = msgspec.field(default_factory=lambda: [0.5, 1.3, 2.9])  # sinusoids [Hz]
     bandwidth: Positive = 5.0  # noise: low-pass cut-off [Hz]
-    seed: int = 0
+    seed: Annotated[int, Meta(ge=0)] = 0  # NumPy's generators take no negative seed
 
 
 class Sensors(Spec):
     encoder_resolution: NonNegative = 0.0  # rad per count; 0: exact positions
     tachometer_noise: NonNegativePerJoint = 0.0  # standard deviation of the measured q̇ [rad/s]
-    seed: int = 0
+    seed: Annotated[int, Meta(ge=0)] = 0  # NumPy's generators take no negative seed
 
 
 class Mismatch(Spec):

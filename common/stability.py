@@ -98,11 +98,16 @@ class StabilityReport:
         return self.continuous_stable and self.discrete_stable
 
 
+def spectral_radius(matrix: np.ndarray) -> float:
+    """max |eig|; infinite for a matrix that overflowed (gains far beyond what the rate can sample)."""
+    return float(np.max(np.abs(np.linalg.eigvals(matrix)))) if np.all(np.isfinite(matrix)) else float("inf")
+
+
 def check(method: str, estimate: Estimate, gains: Gains, period: float, delay: int,
           input_scale: float = 1.0) -> StabilityReport:
     poles = [continuous_poles(method, gains, j) for j in range(gains.dof)]
     phi = transition_matrices(estimate, gains, period, delay, input_scale)
-    radius = [float(np.max(np.abs(np.linalg.eigvals(p)))) for p in phi]
+    radius = [spectral_radius(p) for p in phi]
     return StabilityReport(
         method=method,
         continuous_stable=all(max(p.real for p in values) < 0 for joint in poles for values in joint.values()),

@@ -18,7 +18,7 @@ from pathlib import Path
 from ctm.inproc import run_inproc
 from common.scenario import load_scenario
 from ctm.launch import run_distributed
-from pingpong import ping
+from ctm.pingpong import ping
 
 
 def timed(fn) -> float:

@@ -26,7 +26,7 @@ from rich.table import Table
 from common.scenario import load_scenario
 from ctm.launch import run_distributed
 from ctm.scheduling import RT_PRIORITY
-from pingpong import ping
+from ctm.pingpong import ping
 
 CLOSED_LOOP_ROUNDS = 5000
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 import numpy as np
 
 from common.outcome import closing_event, verdict
-from common.setup import reference_of, robot_of
 from common.trace import Trace
 
 
@@ -45,6 +44,8 @@ def gateway_counts(trace: Trace) -> dict[str, int]:
 def scenario_reference(trace: Trace) -> np.ndarray:
     """q_d at every tick of the trace, recomputed from the scenario: what the run had to track,
     whatever the controller says it tracked."""
+    from common.setup import reference_of, robot_of  # the robot model: loaded by an evaluation, not by `ctm`
+
     reference = reference_of(trace.scenario, robot_of(trace.scenario))
     return reference.table(trace.t)[0]
 

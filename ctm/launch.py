@@ -87,6 +87,7 @@ class Services:
                     cmd, env=env, stdin=subprocess.DEVNULL, stderr=err, text=True,
                     stdout=subprocess.PIPE if name == "plant" else subprocess.DEVNULL)
         self.tick = 0
+        self.rss_mb: dict[str, float] = {}
         threading.Thread(target=self._read_progress, daemon=True).start()
 
     def _read_progress(self) -> None:
@@ -94,6 +95,16 @@ class Services:
             word, _, rest = line.partition(" ")
             if word == "progress":
                 self.tick = int(rest.split()[0])
+
+    def sample_rss(self) -> None:
+        """Each running service's peak resident memory so far [MB] (Linux's VmHWM), kept in `rss_mb`."""
+        for name, proc in self.procs.items():
+            try:
+                with open(f"/proc/{proc.pid}/status") as status:
+                    peak = next(line for line in status if line.startswith("VmHWM:"))
+            except (OSError, StopIteration):  # gone, or not Linux
+                continue
+            self.rss_mb[name] = int(peak.split()[1]) / 1024
 
     def failed(self) -> list[str]:
         return [name for name, proc in self.procs.items() if proc.poll() not in (None, 0)]
@@ -147,6 +158,7 @@ def supervise(services: Services, show: Callable[[int], None]) -> list[str]:
         if not services.running():
             return []
         show(services.tick)
+        services.sample_rss()
         time.sleep(POLL_S)
 
 
@@ -227,7 +239,7 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
         raise LaunchError(f"the distributed run left no readable log ({err}):\n{report}") from None
     for line in [log.warning] * bool(log.warning) + log.problems:
         Console(stderr=True).print(f"[yellow]warning:[/yellow] {escape(line)}", highlight=False, soft_wrap=True)
-    result = {**evaluate(log.trace, complete=log.complete), "mcap": str(mcap)}
+    result = {**evaluate(log.trace, complete=log.complete), "mcap": str(mcap), "rss_mb": services.rss_mb}
     if log.problems:
         result["problems"] = log.problems
     if failed:

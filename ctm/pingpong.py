@@ -5,7 +5,7 @@ Two processes, one peer each, the publishers set up as the realtime loop's State
 schedule t0 + k/rate and waits for the echo on its subscriber's channel; the pong side echoes
 every sample from its channel. Nothing but Zenoh and the clock is in the loop.
 
-    python benchmarks/pingpong.py --seconds 10
+    python -m ctm.pingpong --seconds 10      (the baseline of `ctm bench` and of benchmarks/)
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def exchange(seconds: float, rate: float, size: int, count: int | None) -> dict:
         echoes = session.declare_subscriber(PONG)
         alive = session.liveliness().declare_subscriber(PONG, history=True)
         pub = session.declare_publisher(PING, **publisher_options("state", "realtime"))
-        peer = subprocess.Popen([sys.executable, __file__, "--pong", endpoint])
+        peer = subprocess.Popen([sys.executable, "-m", "ctm.pingpong", "--pong", endpoint])
         try:
             wait_for_token(alive, peer)
             began = time.perf_counter()

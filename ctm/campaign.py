@@ -192,10 +192,11 @@ def record_inproc(scenario: Scenario, path: Path, run_id: str) -> Path:
     from common.messages import TICK_KINDS, Event
     from common.setup import validate
     from ctm.inproc import run_inproc  # the numerical core, loaded by the runs, not by `ctm` itself
+    from ctm.views import Views
     from services.gateway.drives import drive_class
 
     validate(scenario)  # before the writer: a rejected scenario leaves no file
-    writer = LogWriter(path, scenario, run_id)
+    writer = LogWriter(path, scenario, run_id, views=Views(scenario))
     # As the recorder logs a run: log time is tick 0's wall-clock time plus the simulated time.
     tick0 = time.time_ns()
     truth = capabilities(drive_class(scenario.plant.drive))["truth"]

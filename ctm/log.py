@@ -16,7 +16,7 @@ import io
 from dataclasses import dataclass, field
 from pathlib import Path
 from struct import error as StructError
-from typing import BinaryIO, Callable, Collection, Sequence, TypeVar
+from typing import TYPE_CHECKING, BinaryIO, Callable, Collection, Sequence, TypeVar
 
 import msgspec
 from mcap.data_stream import ReadDataStream
@@ -31,6 +31,10 @@ from zstandard import ZstdError
 from common.messages import MESSAGES, SCHEMA_HASH, TICK_KINDS, json_schema_bytes
 from common.scenario import Scenario, from_json, to_json
 from common.trace import Trace, TraceBuilder
+from ctm.views import VIEW_TOPICS, view_schema
+
+if TYPE_CHECKING:
+    from ctm.views import Views
 
 RUN_METADATA = "ctm.run"
 COUNTS_METADATA = "ctm.counts"
@@ -67,8 +71,18 @@ def topic(kind: str) -> str:
     return f"/{kind}"
 
 
+def channel_schemas() -> dict[str, tuple[str, bytes]]:
+    """Every channel of a log (and of the live view): topic → (schema name, JSON Schema bytes).
+    ctm's own messages, then the viewers' (ctm.views), which ctm's reader leaves alone."""
+    own = {topic(kind): (struct.__name__, json_schema_bytes(struct)) for kind, struct in MESSAGES.items()}
+    return own | {view: view_schema(view) for view in VIEW_TOPICS}
+
+
 class LogWriter:
-    def __init__(self, path: Path, scenario: Scenario, run_id: str, *, flush_every: int = 1000) -> None:
+    """With `views`, every message also writes the view messages it makes (ctm.views)."""
+
+    def __init__(self, path: Path, scenario: Scenario, run_id: str, *, flush_every: int = 1000,
+                 views: Views | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file: BinaryIO = open(self.path, "wb")
@@ -76,9 +90,10 @@ class LogWriter:
         self._writer.start(profile="", library=f"ctm {versions()['ctm']}")
         self._encoder = msgspec.json.Encoder()
         self._channels = {}
-        for kind, struct in MESSAGES.items():
-            schema = self._writer.register_schema(struct.__name__, "jsonschema", json_schema_bytes(struct))
-            self._channels[kind] = self._writer.register_channel(topic(kind), "json", schema)
+        for name, (schema_name, schema_data) in channel_schemas().items():
+            schema = self._writer.register_schema(schema_name, "jsonschema", schema_data)
+            self._channels[name] = self._writer.register_channel(name, "json", schema)
+        self.views = views
         self._writer.add_metadata(RUN_METADATA, {
             "run_id": run_id,
             "scenario": to_json(scenario).decode(),
@@ -86,20 +101,29 @@ class LogWriter:
             **{f"version.{k}": v for k, v in versions().items()},
         })
         self.counts = {kind: 0 for kind in MESSAGES}
+        self._sequence = dict.fromkeys(VIEW_TOPICS, 0)
         self.flush_every = flush_every
         self._since_flush = 0
 
-    def write(self, kind: str, message: msgspec.Struct, log_time_ns: int, publish_time_ns: int | None = None) -> bytes:
-        """Append one message (publish time: when it arrived; by default its log time); returns its
-        JSON, for whoever else wants to show it (a live view)."""
-        data = self._encoder.encode(message)
-        self._writer.add_message(self._channels[kind], log_time=log_time_ns, data=data,
-                                 publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
-                                 sequence=self.counts[kind])
+    def write(self, kind: str, message: msgspec.Struct, log_time_ns: int,
+              publish_time_ns: int | None = None) -> list[tuple[str, bytes]]:
+        """Append one message (publish time: when it arrived; by default its log time) and its views,
+        all at its log time; returns each topic and JSON written, for whoever else shows them (a live view)."""
+        publish_time_ns = log_time_ns if publish_time_ns is None else publish_time_ns
+        written = [(topic(kind), self._add(topic(kind), message, log_time_ns, publish_time_ns, self.counts[kind]))]
         self.counts[kind] += 1
-        self._since_flush += 1
+        for view, content in [] if self.views is None else self.views.of(kind, message, log_time_ns):
+            written.append((view, self._add(view, content, log_time_ns, publish_time_ns, self._sequence[view])))
+            self._sequence[view] += 1
         if self._since_flush >= self.flush_every:
             self.flush()
+        return written
+
+    def _add(self, name: str, message: object, log_time_ns: int, publish_time_ns: int, sequence: int) -> bytes:
+        data = self._encoder.encode(message)
+        self._writer.add_message(self._channels[name], log_time=log_time_ns, data=data,
+                                 publish_time=publish_time_ns, sequence=sequence)
+        self._since_flush += 1
         return data
 
     def flush(self) -> None:

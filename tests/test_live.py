@@ -9,6 +9,7 @@ from websockets.sync.client import connect
 
 from common.scenario import load_scenario
 from ctm.launch import free_port, run_distributed
+from ctm.log import channel_schemas
 
 SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk serves (the Foxglove app speaks it)
 MESSAGE_DATA = 0x01  # first byte of a binary server frame carrying a message
@@ -34,12 +35,13 @@ def test_a_foxglove_client_receives_the_runs_states_live(tmp_path: Path) -> None
     try:
         with connect_when_up(f"ws://127.0.0.1:{port}") as ws:
             channels: dict[str, dict] = {}
-            expected = {"/state", "/torque", "/telemetry", "/truth", "/event"}
-            while not expected <= set(channels):  # one advertise frame or several, as the server pleases
+            expected = channel_schemas()  # the log's: ctm's five and the viewers' (/tf, /arm, /log)
+            while not set(expected) <= set(channels):  # one advertise frame or several, as the server pleases
                 frame = ws.recv(timeout=30)
                 if isinstance(frame, str) and json.loads(frame).get("op") == "advertise":
                     channels.update({c["topic"]: c for c in json.loads(frame)["channels"]})
-            assert json.loads(channels["/state"]["schema"])["type"] == "object"
+            assert {t: (c["schemaName"], c["schema"].encode(), c["encoding"]) for t, c in channels.items()} == {
+                t: (name, data, "json") for t, (name, data) in expected.items()}
             ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": channels["/state"]["id"]}]}))
             while not isinstance(frame := ws.recv(timeout=30), bytes) or frame[0] != MESSAGE_DATA:
                 pass

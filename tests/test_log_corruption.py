@@ -111,13 +111,13 @@ def test_the_last_chunk_lost_is_all_ticks_from_its_first_on(log: Path, tmp_path:
 
 
 def rewritten(log: Path, out: Path, replace: dict[tuple[str, int], bytes]) -> Path:
-    """The log written again by LogWriter, message for message, some messages' bytes replaced: by
-    (topic, index on its channel)."""
+    """The log written again by LogWriter, message for message (ctm's own: the reader leaves the views
+    alone), some messages' bytes replaced: by (topic, index on its channel)."""
     kinds = {topic(kind): kind for kind in MESSAGES}
     original = read_log(log)
     writer = LogWriter(out, original.trace.scenario, original.run_id)
     with open(log, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+        for _, channel, message in make_reader(f).iter_messages(topics=list(kinds), log_time_order=False):
             data = replace.get((channel.topic, message.sequence), message.data)
             writer.write(kinds[channel.topic], msgspec.Raw(data), message.log_time)  # Raw: written as it is
     writer.close()

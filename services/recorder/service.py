@@ -7,7 +7,8 @@ the announced ticks is in, on every channel the plant's start Event announced (n
 drive without ground truth), or GRACE_S after that Event; on
 SIGTERM or SIGINT too, once it has written what had already arrived. A message it cannot
 decode, or one with a NaN that the JSON log cannot carry, goes into the log as an Event
-instead: never a crash, never a log that cannot be read.
+instead: never a crash, never a log that cannot be read. Beside the run's messages it writes
+the viewers' (ctm.views): the arm's frames and links for the 3D panel, the Events as log lines.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from common.messages import CODECS, TICK_KINDS, Event
 from common.scenario import Scenario
 from ctm.live import LiveView
 from ctm.log import LogWriter
+from ctm.views import Views
 from ctm.transport import Node, PeerError, Received, Stopped, decode, non_finite_field, open_node
 
 GRACE_S = 2.0
@@ -98,9 +100,10 @@ class Recording:
         arrival = received + self.to_wall
         own = kind == "event" and message.source == "recorder"
         log_time = arrival if self.tick0 is None or own else self.tick0 + round(message.t * 1e9)
-        data = self.writer.write(kind, message, log_time, arrival)
+        written = self.writer.write(kind, message, log_time, arrival)
         if self.live is not None:
-            self.live.log(kind, data, log_time)
+            for topic, data in written:
+                self.live.log(topic, data, log_time)
 
     def close(self) -> None:
         """Log what still waits for a start Event that never came (at its arrival time), and the
@@ -159,7 +162,7 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, out: Path, key: byt
             node.subscribe(run_wildcard(run))
             node.wait_for(("plant", "controller"), peer_timeout)
             node.required = frozenset({"plant"})
-            writer = LogWriter(out, scenario, run)
+            writer = LogWriter(out, scenario, run, views=Views(scenario))
             try:
                 node.announce()
                 closing = record(node, writer, live)

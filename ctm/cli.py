@@ -253,11 +253,13 @@ def schema(
 
 # Logs, reports, the paper's reproduction and campaigns (issue 4).
 from ctm import campaign as _campaign, evaluate as _evaluate, report as _report, reproduce as _reproduce  # noqa: E402
+from ctm import layout as _layout  # noqa: E402
 
 app.command("evaluate")(_evaluate.command)
 app.command("report")(_report.command)
 app.command("campaign")(_campaign.command)
 app.command("reproduce")(_reproduce.command)
+app.command("layout")(_layout.command)
 
 
 if __name__ == "__main__":

@@ -30,10 +30,14 @@ if TYPE_CHECKING:
     from common.scenario import Scenario
 
 FOXGLOVE_SCHEMAS: dict[str, dict] = json.loads(files("ctm").joinpath("foxglove_schemas.json").read_text())["schemas"]
-VIEW_TOPICS = {"/tf": "foxglove.FrameTransforms", "/arm": "foxglove.SceneUpdate", "/log": "foxglove.Log"}
 VIEW_RATE = 50.0  # [Hz] frames for the 3D panel: smooth to the eye, 1/20 of the loop's messages at 1 kHz
 WORLD = "world"  # the robot's base frame, shared by both poses
-POSES = {"actual": (0.15, 0.35, 0.85, 1.0), "desired": (1.0, 0.55, 0.1, 0.6)}  # RGBA of each pose's links
+# Each pose's links: RGBA and line width [m]; the desired pose a wider translucent ghost round the actual one.
+POSES = {"actual": ((0.15, 0.35, 0.85, 1.0), 0.02), "desired": ((1.0, 0.55, 0.1, 0.45), 0.04)}
+# A topic per pose: a viewer that seeks shows the last message of each topic, and the actual pose
+# goes on without the desired one (a controller gone, the drive held in its safe state).
+VIEW_TOPICS = {**{f"/tf/{pose}": "foxglove.FrameTransforms" for pose in POSES},
+               **{f"/arm/{pose}": "foxglove.SceneUpdate" for pose in POSES}, "/log": "foxglove.Log"}
 # foxglove.LogLevel's names and values, as the schema gives them
 LEVEL = {alt["title"]: alt["const"] for alt in FOXGLOVE_SCHEMAS["foxglove.Log"]["properties"]["level"]["oneOf"]}
 # What an operator must look at is an ERROR, what the run survived a WARNING, the rest INFO.
@@ -110,14 +114,14 @@ class Arm:
     def scene(self, pose: str, log_time_ns: int) -> dict:
         """A `foxglove.SceneUpdate` drawing `pose`'s links: a line list and a sphere at each joint,
         locked to the joint's frame, so that they move with the transforms."""
-        r, g, b, a = POSES[pose]
+        (r, g, b, a), width = POSES[pose]
         color = {"r": r, "g": g, "b": b, "a": a}
         entities = [{**EMPTY_ENTITY, "timestamp": stamp(log_time_ns), "frame_id": self.frame(pose, joint),
                      "id": f"{pose}/{joint}", "lifetime": stamp(0), "frame_locked": True,
-                     "lines": [{"type": LINE_LIST, "pose": IDENTITY, "thickness": 0.02, "scale_invariant": False,
+                     "lines": [{"type": LINE_LIST, "pose": IDENTITY, "thickness": width, "scale_invariant": False,
                                 "points": [_vector(p) for p in self.segments[joint]], "color": color,
                                 "colors": [], "indices": []}],
-                     "spheres": [{"pose": IDENTITY, "size": _vector(np.full(3, 0.04)), "color": color}]}
+                     "spheres": [{"pose": IDENTITY, "size": _vector(np.full(3, 2 * width)), "color": color}]}
                     for joint in range(1, self.model.njoints)]
         return {"deletions": [], "entities": entities}
 
@@ -143,7 +147,7 @@ class Views:
             return []
         pose = poses[kind]
         q = message.q_d if kind == "telemetry" else message.q
-        views = [("/tf", self.arm.transforms(pose, q, log_time_ns))]
+        views = [(f"/tf/{pose}", self.arm.transforms(pose, q, log_time_ns))]
         if message.seq % self.scene_every == 0:
-            views.append(("/arm", self.arm.scene(pose, log_time_ns)))
+            views.append((f"/arm/{pose}", self.arm.scene(pose, log_time_ns)))
         return views

@@ -26,7 +26,7 @@ def connect_when_up(uri: str, timeout: float = 30.0):
             time.sleep(0.05)
 
 
-def test_a_foxglove_client_receives_the_runs_states_live(tmp_path: Path) -> None:
+def test_a_foxglove_client_receives_the_runs_states_and_arm_live(tmp_path: Path) -> None:
     port = free_port()
     scenario = load_scenario("paper-2link", ["duration=4"])
     result: dict = {}
@@ -35,19 +35,24 @@ def test_a_foxglove_client_receives_the_runs_states_live(tmp_path: Path) -> None
     try:
         with connect_when_up(f"ws://127.0.0.1:{port}") as ws:
             channels: dict[str, dict] = {}
-            expected = channel_schemas()  # the log's: ctm's five and the viewers' (/tf, /arm, /log)
+            expected = channel_schemas()  # the log's: ctm's five and the viewers' (/tf/…, /arm/…, /log)
             while not set(expected) <= set(channels):  # one advertise frame or several, as the server pleases
                 frame = ws.recv(timeout=30)
                 if isinstance(frame, str) and json.loads(frame).get("op") == "advertise":
                     channels.update({c["topic"]: c for c in json.loads(frame)["channels"]})
             assert {t: (c["schemaName"], c["schema"].encode(), c["encoding"]) for t, c in channels.items()} == {
                 t: (name, data, "json") for t, (name, data) in expected.items()}
-            ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": channels["/state"]["id"]}]}))
-            while not isinstance(frame := ws.recv(timeout=30), bytes) or frame[0] != MESSAGE_DATA:
-                pass
-            # opcode, subscription id (u32), log time (u64), then the JSON message itself
-            state = json.loads(frame[1 + 4 + 8:])
-            assert len(state["q"]) == 2 and state["seq"] >= 0
+            topics = {1: "/state", 2: "/tf/actual"}
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": sub, "channelId": channels[name]["id"]} for sub, name in topics.items()]}))
+            first: dict[str, dict] = {}
+            while len(first) < len(topics):
+                frame = ws.recv(timeout=30)
+                if isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
+                    # opcode, subscription id (u32), log time (u64), then the JSON message itself
+                    first.setdefault(topics[int.from_bytes(frame[1:5], "little")], json.loads(frame[1 + 4 + 8:]))
+            assert len(first["/state"]["q"]) == 2 and first["/state"]["seq"] >= 0
+            assert [t["child_frame_id"] for t in first["/tf/actual"]["transforms"]] == ["actual/joint1", "actual/joint2"]
     finally:
         runner.join(timeout=60)
     assert result["steps"] == scenario.steps  # the live view costs the log nothing

@@ -18,7 +18,7 @@ import pytest
 from mcap.reader import make_reader
 
 from common.messages import MESSAGES, Counts, Event
-from common.robots import load_robot
+from common.robots import Robot, load_robot
 from common.scenario import load_scenario
 from ctm.launch import run_distributed
 from ctm.layout import SCRIPT_PREFIX, path_topic
@@ -101,7 +101,7 @@ def test_the_viewers_parser_accepts_every_topic_of_a_real_log(channels: list[dic
     verdicts = parse_channels(studio_parser(cache), channels)
     assert {topic: v.get("error") for topic, v in verdicts.items()} == {c["topic"]: None for c in channels}
     assert {"q_d", "dq_hat", "u_psi", "tau"} <= set(verdicts["/telemetry"]["fields"])  # plottable by name
-    assert "transforms" in verdicts["/tf"]["fields"] and "entities" in verdicts["/arm"]["fields"]
+    assert "transforms" in verdicts["/tf/actual"]["fields"] and "entities" in verdicts["/arm/desired"]["fields"]
 
 
 def test_the_viewers_parser_refuses_what_the_viewer_would_drop(cache: Path) -> None:
@@ -146,7 +146,7 @@ def test_truth_log_times_are_tick_0s_time_plus_k_periods(messages: dict) -> None
     for kind in ("state", "torque", "telemetry", "truth"):
         for log_time, m in messages[f"/{kind}"]:
             ticks[m["seq"]].add(log_time)
-    for log_time, m in messages["/tf"]:
+    for log_time, m in messages["/tf/actual"] + messages["/tf/desired"]:
         ticks[int(round((log_time - start["wall_ns"]) / period_ns))].add(log_time)
     assert len(ticks) == 2000 and all(len(times) == 1 for times in ticks.values())
 
@@ -155,22 +155,27 @@ def test_the_frames_are_the_arms_forward_kinematics(messages: dict) -> None:
     robot = load_robot("two-link")
     truth = {log_time: m["q"] for log_time, m in messages["/truth"]}
     desired = {log_time: m["q_d"] for log_time, m in messages["/telemetry"]}
-    frames = messages["/tf"]
-    assert len(frames) == 2 * 2000 // 20  # both poses at 50 Hz
-    for log_time, message in frames:
-        transforms = {t["child_frame_id"]: t for t in message["transforms"]}
-        pose = next(iter(transforms)).split("/")[0]
-        q = np.array((truth if pose == "actual" else desired)[log_time])
-        data = robot.model.createData()
-        pin.forwardKinematics(robot.model, data, q)
-        placement = pin.SE3.Identity()  # world → the last joint, composed as a viewer composes the tree
-        for name in robot.joint_names:
-            t = transforms[f"{pose}/{name}"]
-            rotation = pin.Quaternion(*(t["rotation"][k] for k in "wxyz")).matrix()
-            placement = placement * pin.SE3(rotation, np.array([t["translation"][k] for k in "xyz"]))
-        assert np.allclose(placement.homogeneous, data.oMi[2].homogeneous, atol=1e-12)
-    assert {e["id"] for _, m in messages["/arm"] for e in m["entities"]} == {
-        "actual/1", "actual/2", "desired/1", "desired/2"}
+    for pose, source in (("actual", truth), ("desired", desired)):
+        frames = messages[f"/tf/{pose}"]
+        assert len(frames) == 2000 // 20  # 50 Hz
+        for log_time, message in frames:
+            assert_frames_compose(robot, pose, message["transforms"], np.array(source[log_time]))
+        (_, links), *_ = messages[f"/arm/{pose}"]  # once a second, at ticks 0 and 1000
+        assert [(e["id"], e["frame_id"]) for e in links["entities"]] == [(f"{pose}/1", f"{pose}/joint1"),
+                                                                         (f"{pose}/2", f"{pose}/joint2")]
+
+
+def assert_frames_compose(robot: Robot, pose: str, frames: list[dict], q: np.ndarray) -> None:
+    """World → the last joint, composed from `frames` as a viewer composes the tree, is Pinocchio's."""
+    transforms = {t["child_frame_id"]: t for t in frames}
+    placement = pin.SE3.Identity()
+    for name in robot.joint_names:
+        t = transforms[f"{pose}/{name}"]
+        rotation = pin.Quaternion(*(t["rotation"][k] for k in "wxyz")).matrix()
+        placement = placement * pin.SE3(rotation, np.array([t["translation"][k] for k in "xyz"]))
+    data = robot.model.createData()
+    pin.forwardKinematics(robot.model, data, q)
+    assert np.allclose(placement.homogeneous, data.oMi[robot.model.njoints - 1].homogeneous, atol=1e-12)
 
 
 def test_events_are_log_lines_leveled_by_kind(messages: dict) -> None:
@@ -206,7 +211,7 @@ def test_ctm_layout_names_the_logs_topics(run: Path, channels: list[dict], tmp_p
     read, scripted = referenced_topics(layout)
     outputs = {t for t in scripted if t.startswith(SCRIPT_PREFIX)}
     assert read - outputs <= in_log and scripted - outputs <= in_log
-    assert {"/telemetry", "/truth", "/arm", "/log", "/event"} <= read and outputs == {"/studio_script/tracking_error"}
+    assert {"/telemetry", "/truth", "/arm/actual", "/arm/desired", "/log", "/event"} <= read and outputs == {"/studio_script/tracking_error"}
     tabs = layout["configById"]["Tab!joints"]["tabs"]
     assert [tab["title"] for tab in tabs] == ["joint 1", "joint 2"]
     panels = set(layout["configById"])

@@ -9,6 +9,7 @@ business. It never raises on bad input; it counts it.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -25,11 +26,12 @@ class Limits:
     watchdog_timeout: float  # [s]
 
     def clamp(self, tau: np.ndarray, held: np.ndarray, period: float) -> np.ndarray:
-        """`tau` within the torque limits and within rate · period of the torque `held` until now."""
-        clamped = np.clip(tau, -self.torque, self.torque)
+        """`tau` within the torque limits and within rate · period of the torque `held` until now.
+        (np.minimum/np.maximum: np.clip costs ten times as much on six joints.)"""
+        clamped = np.minimum(np.maximum(tau, -self.torque), self.torque)
         if self.rate > 0.0:
             step = self.rate * period
-            clamped = np.clip(clamped, held - step, held + step)
+            clamped = np.minimum(np.maximum(clamped, held - step), held + step)
         return clamped
 
 
@@ -67,7 +69,7 @@ class Gateway:
             return f"seq {torque.seq} where {expected_seq} was due"
         if len(torque.tau) != self.held.size:
             return f"{len(torque.tau)} torques for {self.held.size} joints"
-        if not np.all(np.isfinite(torque.tau)):
+        if not all(map(math.isfinite, torque.tau)):
             return "non-finite torque"
         return None
 
@@ -114,7 +116,7 @@ class Gateway:
         tau = np.asarray(torque.tau, dtype=float)
         self.held = self.limits.clamp(tau, self.held, self.period)
         self.held_seq = torque.seq
-        if np.array_equal(self.held, tau):
+        if (self.held == tau).all():
             return "command"
         self.counts["clamped"] += 1
         return "clamped"

@@ -32,16 +32,22 @@ def observer_matrix(gains: list[float]) -> np.ndarray:
     return a
 
 
+def eigenvalues(matrix: np.ndarray) -> np.ndarray:
+    """The eigenvalues; +inf for a matrix that overflowed (gains beyond anything the loop can use)."""
+    return np.linalg.eigvals(matrix) if np.all(np.isfinite(matrix)) else np.array([np.inf])
+
+
 def continuous_poles(method: str, gains: Gains, j: int) -> dict[str, np.ndarray]:
     """The eigenvalues that the continuous design of joint j must have in the open left half-plane."""
-    poles = {"A_F": np.linalg.eigvals(controller_matrix(gains.kp[j], gains.kv[j]))}
+    poles = {"A_F": eigenvalues(controller_matrix(gains.kp[j], gains.kv[j]))}
     if method in ("OB", "CDL"):
-        poles["A_L"] = np.linalg.eigvals(observer_matrix([gains.lp[j], gains.lv[j]]))
+        poles["A_L"] = eigenvalues(observer_matrix([gains.lp[j], gains.lv[j]]))
     if method == "PM":
-        poles["A_L"] = np.linalg.eigvals(observer_matrix([gains.lp[j], gains.lv[j], gains.lpsi[j]]))
+        poles["A_L"] = eigenvalues(observer_matrix([gains.lp[j], gains.lv[j], gains.lpsi[j]]))
     if method == "CDL":
         gamma = gains.lpsi if gains.cdl_gamma is None else gains.cdl_gamma
-        poles["Psi"] = np.roots(cdl_filter(gains.lp[j], gains.lv[j], gains.kv[j], gamma[j])[1])
+        denominator = cdl_filter(gains.lp[j], gains.lv[j], gains.kv[j], gamma[j])[1]
+        poles["Psi"] = np.roots(denominator) if np.all(np.isfinite(denominator)) else np.array([np.inf])
     return poles
 
 
@@ -99,8 +105,7 @@ class StabilityReport:
 
 
 def spectral_radius(matrix: np.ndarray) -> float:
-    """max |eig|; infinite for a matrix that overflowed (gains far beyond what the rate can sample)."""
-    return float(np.max(np.abs(np.linalg.eigvals(matrix)))) if np.all(np.isfinite(matrix)) else float("inf")
+    return float(np.max(np.abs(eigenvalues(matrix))))
 
 
 def check(method: str, estimate: Estimate, gains: Gains, period: float, delay: int,

@@ -417,10 +417,14 @@ def finish(run: Run, future: Future, pool: Pool) -> Outcome:
 
 # -------------------------------------------------------------------------------------- results
 
+MACHINE_FIGURES = ("rss_mb",)  # what a run measured of the machine, not of the experiment: not in results.csv
+
+
 def rows_of(campaign: Campaign, outcomes: Sequence[Outcome]) -> list[dict]:
     """One flat row per run: id, status, grid values, then every metric per joint."""
     return [{"run_id": o.run.run_id, "status": o.status, "error": o.error, "seconds": round(o.seconds, 2),
-             **{c: o.run.values[c] for c in campaign.columns}, **flatten(o.result or {})} for o in outcomes]
+             **{c: o.run.values[c] for c in campaign.columns},
+             **flatten({k: v for k, v in (o.result or {}).items() if k not in MACHINE_FIGURES})} for o in outcomes]
 
 
 def write_csv(rows: Sequence[dict], path: Path) -> Path:

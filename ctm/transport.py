@@ -61,6 +61,7 @@ ALIVE = "alive"  # inbox tag of a liveliness change, beside the message kinds
 QUERY = "query"  # inbox tag of a query to one of the node's queryables: (QUERY, query, its key expression)
 POLL_S = 0.2  # how often a blocked loop looks at the stop flag
 SCENARIO_TIMEOUT_S = 5.0  # how long to wait for a peer to say which scenario it runs
+LINK_SETTLE_S = 0.05  # how long a node that saw a peer go looks whether its links went too
 
 
 class PeerError(RuntimeError):
@@ -123,6 +124,7 @@ class Node:
         self._kind_of = {key: kind for kind, key in self.keys.items()}
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.peers: set[str] = set()
+        self.routed = False  # the run's services reach this one through a router
         self.required: frozenset[str] = frozenset()
         self.stopping = False
         self._held: deque[Received] = deque()
@@ -193,6 +195,7 @@ class Node:
             return
         if present:
             self.peers.add(service)
+            self.routed = self.routed or bool(list(self.session.info.routers_zid()))
             return
         self.peers.discard(service)
         if service in self.required:
@@ -210,12 +213,20 @@ class Node:
         return f"{head}: {listed}{more}. Start every service of a run with the same scenario"
 
     def _departure(self, service: str) -> str:
-        """Why a required peer is gone: it left, or this node lost every link (then it is the link)."""
-        info = self.session.info
-        if not list(info.routers_zid()) and not list(info.peers_zid()):
-            return (f"lost every Zenoh link, so the {service} of run {self.run} is out of reach: the router or "
-                    "the network is gone, not (only) the peer")
-        return f"the {service} of run {self.run} went away"
+        """Why a required peer is gone: it left, or this node lost its links (then it is the link).
+        Through a router: the router is gone. Among peers: no link is left while other services were
+        still there (a node whose only peer left has lost nothing but the peer). Zenoh drops the
+        tokens as it drops a link, not always after: look again for a moment before blaming the peer."""
+        deadline = time.monotonic() + LINK_SETTLE_S
+        while True:
+            info = self.session.info
+            routers, peers = list(info.routers_zid()), list(info.peers_zid())
+            if (not routers) if self.routed else (not peers and self.peers):
+                return (f"lost every Zenoh link, so the {service} of run {self.run} is out of reach: the router "
+                        "or the network is gone, not (only) the peer")
+            if time.monotonic() >= deadline:
+                return f"the {service} of run {self.run} went away"
+            time.sleep(0.005)
 
     def _take(self, deadline: float | None) -> Received | None:
         """The next data message before `deadline` (monotonic s; None: no limit), or None: either

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 from mcap.writer import Writer
 from typer.testing import CliRunner
 
@@ -35,6 +36,7 @@ def test_evaluate_gives_exactly_what_a_distributed_run_printed(tmp_path: Path) -
     ran = cli("run", "paper-2link", "--json", "--method", "PM", "--out", str(tmp_path), *(f"--set={s}" for s in SHORT))
     assert ran.exit_code == 0, ran.output
     run_metrics, = json_lines(ran.stdout)
+    assert set(run_metrics.pop("rss_mb")) == {"plant", "controller", "recorder"}  # of the run, not its log
     evaluated = cli("evaluate", run_metrics["mcap"], "--json")
     assert evaluated.exit_code == 0, evaluated.output
     assert json_lines(evaluated.stdout) == [run_metrics]  # exact, "mcap" included
@@ -56,9 +58,10 @@ def test_steady_window_option_changes_only_the_steady_state_error(log: Path) -> 
 
 
 def test_truncated_log_is_evaluated_up_to_its_last_chunk_with_a_warning(log: Path, tmp_path: Path) -> None:
-    data = log.read_bytes()
+    with open(log, "rb") as f:
+        last = max(make_reader(f).get_summary().chunk_indexes, key=lambda index: index.chunk_start_offset)
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[: len(data) * 2 // 3])
+    cut.write_bytes(log.read_bytes()[: last.chunk_start_offset + last.chunk_length // 2])  # in its last chunk
     result = cli("evaluate", str(cut), "--json")
     assert result.exit_code == 3, result.output  # evaluated, and a run cut short is not ok
     metrics, = json_lines(result.stdout)

@@ -49,7 +49,7 @@ def assert_reproduces_inproc(result: dict, scenario) -> None:
     for field in FIELDS:
         np.testing.assert_allclose(getattr(log.trace, field), getattr(reference, field), rtol=0, atol=1e-9,
                                    err_msg=field)
-    assert {k: v for k, v in result.items() if k != "mcap"} == evaluate(reference)
+    assert {k: v for k, v in result.items() if k not in ("mcap", "rss_mb")} == evaluate(reference)
 
 
 def test_two_lockstep_runs_at_once_each_reproduce_the_inprocess_run(tmp_path: Path) -> None:

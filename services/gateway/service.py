@@ -14,7 +14,9 @@ the torque to the drive. The round trip of tick k (State k published → Torque 
 in the Zenoh callback) goes into State k + 1.
 
 A drive method that raises ends the run: the runtime publishes an `aborted` Event naming the
-drive, the method and the error, asks the drive once more to hold, closes it and exits 1.
+drive, the method and the error, asks the drive once more to hold, closes it and exits 1. A run
+that ends otherwise before its last tick (a peer or the link lost, a signal) leaves the drive
+held too, before it is closed.
 """
 
 from __future__ import annotations
@@ -231,6 +233,7 @@ def serve(node: Node, plant: PlantSide, out: Outputs, progress: Progress, peer_t
         loop = (run_realtime(node, plant, out, progress, start) if realtime
                 else run_lockstep(node, plant, out, progress, peer_timeout))
     except (PeerError, Stopped, DriveFault) as err:
+        try_to_hold(plant.drive)  # whatever ended the run, the arm is left in the drive's safe state
         node.event(plant.t, "aborted", str(err) or "stopped by a signal", plant.k, counts=plant.final_counts())
         leave_after_the_recorder(node)
         raise
@@ -253,11 +256,7 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, key: bytes, peer_ti
             node.announce()
             node.wait_for(("controller", "recorder"), peer_timeout)
             node.required = frozenset({"controller", "recorder"})
-            try:
-                serve(node, plant, out, Progress(plant.steps, progress), peer_timeout)
-            except DriveFault:
-                try_to_hold(drive)
-                raise
+            serve(node, plant, out, Progress(plant.steps, progress), peer_timeout)
     finally:
         drive.close()
 

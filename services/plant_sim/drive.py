@@ -57,7 +57,8 @@ class Simulator(Drive):
         return tau
 
     def _advance(self, tau: np.ndarray) -> None:
-        self.physics.advance(tau + self.tau_d[self.k])
+        # A hold after the last tick (a run stopped as it ended) keeps the last tick's disturbance.
+        self.physics.advance(tau + self.tau_d[min(self.k, len(self.tau_d) - 1)])
         self.k += 1
 
     def ground_truth(self) -> GroundTruth:

@@ -9,13 +9,11 @@ SIGTERM: the recorder then finalises the log), and evaluates the MCAP.
 
 from __future__ import annotations
 
-import os
 import re
 import secrets
 import signal
 import socket
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -31,6 +29,7 @@ from common.keys import check_run_id
 from common.metrics import evaluate
 from common.scenario import Scenario, to_json
 from common.setup import validate
+from ctm.forkserver import Service
 from ctm.log import LogError, read_log
 from ctm.runkey import write_key
 from services.gateway.drives import check as check_drive
@@ -63,38 +62,47 @@ def free_port() -> int:
 
 def commands(spec: Path, run_id: str, mcap: Path, endpoint: str, peer_timeout: float, key_file: Path,
              live: int | None = None, rt_priority: int | None = None) -> dict[str, list[str]]:
-    serve = [sys.executable, "-m", "ctm.serve"]
+    """The arguments of `ctm serve` for each service of a local run."""
     shared = [str(spec), "--run", run_id, "--peer-timeout", f"{peer_timeout:g}", "--key-file", str(key_file)]
     priority = [] if rt_priority is None else ["--rt-priority", str(rt_priority)]  # None: the services' default
     return {
-        "plant": [*serve, "plant", *shared, "--listen", endpoint, "--progress", *priority],
-        "controller": [*serve, "controller", *shared, "--connect", endpoint, *priority],
-        "recorder": [*serve, "recorder", *shared, "--connect", endpoint, "--out", str(mcap),
+        "plant": ["plant", *shared, "--listen", endpoint, "--progress", *priority],
+        "controller": ["controller", *shared, "--connect", endpoint, *priority],
+        "recorder": ["recorder", *shared, "--connect", endpoint, "--out", str(mcap),
                      *([] if live is None else ["--live", str(live)])],
     }
 
 
 class Services:
-    """The running service processes, their stderr files, and the plant's latest tick."""
+    """The running service processes (ctm.forkserver), their output files, and the plant's latest tick."""
 
-    def __init__(self, argv: dict[str, list[str]], scratch: Path) -> None:
-        env = {k: v for k, v in os.environ.items() if k != "ZENOH_CONFIG"}  # a local run is self-contained
-        self.stderr = {name: scratch / f"{name}.stderr" for name in argv}
-        self.procs: dict[str, subprocess.Popen] = {}
-        for name, cmd in argv.items():
-            with open(self.stderr[name], "wb") as err:
-                self.procs[name] = subprocess.Popen(
-                    cmd, env=env, stdin=subprocess.DEVNULL, stderr=err, text=True,
-                    stdout=subprocess.PIPE if name == "plant" else subprocess.DEVNULL)
+    def __init__(self, args: dict[str, list[str]], scratch: Path) -> None:
+        self.stderr = {name: scratch / f"{name}.stderr" for name in args}
+        self.stdout = {name: scratch / f"{name}.stdout" for name in args}
+        self.procs = {name: Service(arguments, self.stdout[name], self.stderr[name])
+                      for name, arguments in args.items()}
         self.tick = 0
         self.rss_mb: dict[str, float] = {}
         threading.Thread(target=self._read_progress, daemon=True).start()
 
     def _read_progress(self) -> None:
-        for line in self.procs["plant"].stdout:
-            word, _, rest = line.partition(" ")
-            if word == "progress":
-                self.tick = int(rest.split()[0])
+        """Follow the plant's `progress <tick> <ticks>` lines as it writes them."""
+        plant = self.procs["plant"]
+        while not self.stdout["plant"].exists() and plant.poll() is None:
+            time.sleep(POLL_S)
+        with open(self.stdout["plant"]) as lines:
+            partial = ""
+            while True:
+                partial += lines.readline()
+                if not partial.endswith("\n"):  # nothing new, or a line still being written
+                    if plant.poll() is not None:
+                        return
+                    time.sleep(POLL_S / 2)
+                    continue
+                word, _, rest = partial.partition(" ")
+                partial = ""
+                if word == "progress":
+                    self.tick = int(rest.split()[0])
 
     def sample_rss(self) -> None:
         """Each running service's peak resident memory so far [MB] (Linux's VmHWM), kept in `rss_mb`."""

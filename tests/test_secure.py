@@ -96,8 +96,8 @@ def states_heard(session: zenoh.Session, seconds: float) -> int:
 
 
 def service_commands(root: Path, spec: Path, mcap: Path) -> dict[str, list[str]]:
-    serve = [sys.executable, "-m", "ctm.serve"]
-    return {name: [*serve, name, str(spec), "--run", RUN, "--config", str(root / f"{name}.json5"),
+    """`ctm serve` arguments of the three services, each with its certificate's config."""
+    return {name: [name, str(spec), "--run", RUN, "--config", str(root / f"{name}.json5"),
                    "--peer-timeout", "30", "--key-file", str(write_key_file(root)), *extra]
             for name, extra in (("plant", ["--progress"]), ("controller", []), ("recorder", ["--out", str(mcap)]))}
 

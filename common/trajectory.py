@@ -35,7 +35,7 @@ class Reference:
         if self.kind == "quintic":
             s, ds, dds = _quintic(np.clip(t / self.duration, 0.0, 1.0))
             moving = t < self.duration
-            return self.start + delta * s, delta * ds * moving / self.duration, delta * dds * moving / self.duration**2
+            return self.start + delta * s, delta * ds * moving / self.duration, delta * dds * moving / (self.duration * self.duration)
         if self.kind == "exponential":
             lam = 1.0 / self.time_constant
             x = lam * t

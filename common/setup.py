@@ -46,11 +46,15 @@ def gains_of(scenario: Scenario, dof: int) -> Gains:
     explicit = {name: per_joint(getattr(c, name), dof, f"control.{name}")
                 for name in ("kp", "kv", "lp", "lv") if getattr(c, name) is not None}
     gamma = None if c.cdl_gamma is None else per_joint(c.cdl_gamma, dof, "control.cdl_gamma")
-    return Gains(
+    gains = Gains(
         kp=explicit.get("kp", base.kp), kv=explicit.get("kv", base.kv),
         lp=explicit.get("lp", base.lp), lv=explicit.get("lv", base.lv),
         lpsi=base.lpsi, fd_cutoff=c.fd_cutoff, cdl_gamma=gamma,
     )
+    for name, source in (("kp", "wc"), ("kv", "wc"), ("lp", "wo"), ("lv", "wo")):
+        if not np.all(np.isfinite(getattr(gains, name))):  # ω² of a finite but huge ω
+            raise ScenarioError(f"control.{source}: {getattr(c, source)} gives {name} = inf: beyond any sampled loop")
+    return gains
 
 
 def stability_of(scenario: Scenario, dof: int) -> StabilityReport:

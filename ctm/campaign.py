@@ -506,7 +506,7 @@ WorkersOption = Annotated[Optional[int], typer.Option(
     help="runs at a time [default: what the machine sustains; with --scheduler, what the workers offer]")]
 SchedulerOption = Annotated[Optional[str], typer.Option(
     envvar="DASK_SCHEDULER_ADDRESS", show_default=False,
-    help="run on the Dask cluster of this scheduler, tcp://HOST:PORT (README: Campaigns on a Dask cluster)")]
+    help="run on the Dask cluster of this scheduler, tcp://HOST:PORT (docs/reproduction.md: Campaigns on a Dask cluster)")]
 
 
 def command(

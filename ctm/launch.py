@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import re
 import secrets
-import signal
 import socket
 import subprocess
 import tempfile
@@ -32,6 +31,7 @@ from common.setup import validate
 from ctm.forkserver import Service
 from ctm.log import LogError, read_log
 from ctm.runkey import write_key
+from ctm.signals import on_stop_signals
 from services.gateway.drives import check as check_drive
 
 PEER_TIMEOUT_S = 30.0  # generous: three services import the stack at once on a small machine
@@ -188,12 +188,8 @@ def signals_as_interrupt() -> Iterator[list[int]]:
         caught.append(signum)
         raise KeyboardInterrupt
 
-    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGTERM, signal.SIGINT)}
-    try:
+    with on_stop_signals(interrupt):
         yield caught
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
 
 def check_output(out_dir: Path) -> None:

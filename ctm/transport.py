@@ -23,7 +23,6 @@ import json
 import math
 import os
 import queue
-import signal
 import sys
 import threading
 import time
@@ -39,6 +38,7 @@ from common.auth import authentic, tag
 from common.keys import data_keys, parse_token, scenario_key, token_key, tokens_of_run
 from common.messages import CODECS, SCHEMA_HASH, Event
 from common.scenario import Scenario, ScenarioMismatch, differences, from_json, scenario_hash, to_json
+from ctm.signals import on_stop_signals
 
 EMBEDDED: dict = {
     "mode": "peer",
@@ -317,9 +317,5 @@ def open_node(service: str, run: str, mode: str, config: zenoh.Config, key: byte
         def stop(_signum: int, _frame: object) -> None:
             node.stopping = True
 
-        previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGINT)}
-        try:
+        with on_stop_signals(stop):
             yield node
-        finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)

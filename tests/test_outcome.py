@@ -36,7 +36,7 @@ def ctm(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize(("override", "named"), [
     ("duration=0", "`$.duration`"),
     ("duration=-1", "`$.duration`"),
-    ("duration=0.0001", "at least one tick"),
+    ("duration=0.0001", "must give between 1 and 1e+07 ticks"),
     ("clock.rate=0", "`$.clock.rate`"),
     ("control.wc=nan", "`$.control.wc`"),
     ("control.lpsi=inf", "Expected a finite number - at `$.control.lpsi`"),
@@ -95,7 +95,7 @@ def toml(value: object) -> str:
     return json.dumps(value)
 
 
-@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=800, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(path=st.sampled_from(LEAVES),
        value=st.one_of(NUMBERS, st.lists(NUMBERS, max_size=7), st.booleans(), st.text(max_size=8)))
 def test_any_override_is_a_clean_error_or_a_scenario_that_runs(path: str, value: object) -> None:

@@ -127,9 +127,9 @@ class Plant(Spec):
     """What sits behind the gateway: a drive (`ctm drives` lists them) and its own settings."""
 
     drive: str = "pinocchio"  # a registered name (pinocchio, mujoco, cia402, …) or module:Class
-    # The simulators' steps per tick; None: the engine's own (Pinocchio: 1, halved where its error
-    # estimate asks; MuJoCo: 4 RK4 steps).
-    substeps: Annotated[int, Meta(ge=1)] | None = None
+    # The simulators' steps per tick, at most 100 (each costs as much as a tick); None: the engine's
+    # own (Pinocchio: 1, halved where its error estimate asks; MuJoCo: 4 RK4 steps).
+    substeps: Annotated[int, Meta(ge=1, le=100)] | None = None
     # The simulators' safe state, a position hold as a drive's quick stop holds: gravity compensation
     # + safe_stiffness × (where the hold began − q) − safe_damping × q̇.
     safe_stiffness: NonNegativePerJoint = 100.0  # [N·m/rad]

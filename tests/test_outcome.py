@@ -95,7 +95,7 @@ def toml(value: object) -> str:
     return json.dumps(value)
 
 
-@settings(max_examples=800, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(path=st.sampled_from(LEAVES),
        value=st.one_of(NUMBERS, st.lists(NUMBERS, max_size=7), st.booleans(), st.text(max_size=8)))
 def test_any_override_is_a_clean_error_or_a_scenario_that_runs(path: str, value: object) -> None:

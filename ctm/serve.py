@@ -83,7 +83,7 @@ def _serve(service: str, body: Callable[[Scenario, zenoh.Config, bytes], None], 
             if refused:
                 err_console.print(f"{service}: SCHED_FIFO refused ({escape(refused)}): normal priority, expect more "
                                   "deadline misses on a busy machine", highlight=False)
-            body(scenario, zenoh_config(connect or (), listen or (), config, mode=scenario.clock.mode), key)
+            body(scenario, zenoh_config(connect or (), listen or (), config), key)
     except (ScenarioError, KeyExprError, RunKeyError, zenoh.ZError) as err:
         code, message = 2, str(err)
     except (PeerError, DriveFault) as err:

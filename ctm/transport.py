@@ -73,17 +73,11 @@ class Stopped(Exception):
 
 
 def zenoh_config(connect: Sequence[str] = (), listen: Sequence[str] = (), file: Path | None = None,
-                 env: Mapping[str, str] = os.environ, mode: str = "realtime") -> zenoh.Config:
-    """The config of a file, or the embedded default for a run in `mode`. A lockstep run's default
-    takes Zenoh's low-latency transport: no priority queues or batching, every message written
-    at once (round trips/s +50 %, a third less CPU per message, measured here); it blocks rather
-    than drops on a full link, which lockstep does anyway. Realtime keeps the priority queues, to
-    drop data rather than stall the loop. Zenoh negotiates it per link: a peer of either kind joins."""
+                 env: Mapping[str, str] = os.environ) -> zenoh.Config:
+    # Zenoh's low-latency transport (no priority queues or batching) was tried for lockstep: +50 %
+    # bare round trips, but with it a third of local runs' peers never found each other.
     source = file or env.get("ZENOH_CONFIG")
     config = zenoh.Config.from_file(str(source)) if source else zenoh.Config.from_json5(json.dumps(EMBEDDED))
-    if not source and mode == "lockstep":
-        config.insert_json5("transport/unicast/lowlatency", "true")
-        config.insert_json5("transport/unicast/qos/enabled", "false")  # which low latency requires
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if listen:
@@ -309,7 +303,12 @@ def non_finite_field(message: msgspec.Struct) -> str:
     for name in message.__struct_fields__:
         value = getattr(message, name)
         values = (value,) if isinstance(value, float) else value if isinstance(value, list) else ()
-        if not all(math.isfinite(v) for v in values if isinstance(v, float)):
+        try:
+            if math.isfinite(sum(values)):  # the usual case in one C loop; NaN and ±inf make the sum so
+                continue
+        except TypeError:  # not numbers (the channels of an Event)
+            continue
+        if not all(math.isfinite(v) for v in values):
             return name
     return ""
 

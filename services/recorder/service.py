@@ -30,8 +30,8 @@ from ctm.views import Views
 from ctm.transport import Node, PeerError, Received, Stopped, decode, non_finite_field, open_node
 
 GRACE_S = 2.0
-# The recorder is off the loop's path and its inbox is unbounded: on a small machine, let the
-# plant and the controller have the CPU first (fewer realtime misses, faster lockstep).
+# In realtime the recorder is off the loop's path (its data may be dropped): on a small machine, let
+# the plant and the controller have the CPU first, for fewer deadline misses.
 NICENESS = 10
 
 
@@ -155,7 +155,8 @@ def record(node: Node, writer: LogWriter, live: LiveView | None = None) -> Event
 def main(scenario: Scenario, config: zenoh.Config, run: str, out: Path, key: bytes, peer_timeout: float = 10.0,
          live_port: int | None = None) -> None:
     """Record one run into `out` (an .mcap path); with `live_port`, serve it to Foxglove as it goes."""
-    os.nice(NICENESS)
+    if scenario.clock.mode == "realtime":  # in lockstep it paces the loop (its links block when it lags): no nice
+        os.nice(NICENESS)
     live = None if live_port is None else LiveView(live_port)
     try:
         with open_node("recorder", run, scenario.clock.mode, config, key, scenario) as node:

@@ -244,11 +244,20 @@ def readable(message: str) -> str:
     return message
 
 
-def load_scenario(source: str, overrides: Sequence[str] = ()) -> Scenario:
-    """A built-in scenario by name, or a TOML file by path, with `FIELD=VALUE` overrides applied."""
+def load_table(source: str, overrides: Sequence[str] = ()) -> tuple[str, dict]:
+    """The TOML table of a built-in scenario or a file, with `FIELD=VALUE` overrides applied."""
     name, table = _read(source)
     for assignment in overrides:
         apply_override(table, assignment)
+    return name, table
+
+
+def load_scenario(source: str, overrides: Sequence[str] = ()) -> Scenario:
+    """A built-in scenario by name, or a TOML file by path, with `FIELD=VALUE` overrides applied."""
+    name, table = load_table(source, overrides)
+    # Where a run goes (`[deploy]`, common/agents.py) is not what it is: not part of the scenario,
+    # nor of its hash, so the same experiment placed anywhere is the same experiment.
+    table.pop("deploy", None)
     return from_dict(table, name)
 
 

@@ -13,8 +13,10 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+import msgspec
+
 from common.scenario import ScenarioError, builtin_names, load_scenario
-from ctm.serve import serve
+from ctm.serve import ConfigOpt, ConnectOpt, ListenOpt, serve
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
 console = Console()
@@ -130,11 +132,21 @@ def run(
     rt_priority: Annotated[Optional[int], typer.Option(
         "--rt-priority", min=0, max=99, help="SCHED_FIFO priority of a realtime plant and controller "
                                               "(default 20 where allowed; 0: normal scheduling)")] = None,
+    on: Annotated[Optional[list[str]], typer.Option(
+        "--on", help="place the services on agents (`ctm agents`): plant=NAME,controller=NAME,recorder=NAME, each "
+                     "an agent's name or LABEL=VALUE (plant=drive=true); also a [deploy] table in the scenario")] = None,
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    config: ConfigOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
 ) -> None:
     """Run a scenario and print its per-joint metrics and outcome. Exits 0 if the outcome is ok, 3 if
     it is degraded, safe-state or aborted, 2 for invalid input, 1 if the run failed before it had a
-    log, 130 or 143 if Ctrl-C or SIGTERM stopped it (after finalising the log)."""
+    log, 130 or 143 if Ctrl-C or SIGTERM stopped it (after finalising the log).
+
+    With --on (or a [deploy] table) the agents of other machines start the services, and the log
+    comes back into --out here; --connect/--listen/--config are this command's Zenoh to reach them."""
+    from common.agents import PlacementError, deployment, parse_on
     from common.metrics import evaluate
     from ctm.inproc import run_inproc
     from ctm.launch import LaunchError, OutputError, run_distributed
@@ -143,9 +155,23 @@ def run(
         fail("--live shows a distributed run; drop --inproc")
     chosen = scenario_from_cli(scenario, method, set_, mode, allow_unstable, drive)
     try:
-        result = (evaluate(run_inproc(chosen)) if inproc
-                  else run_distributed(chosen, out, progress=not as_json, live=live, rt_priority=rt_priority))
-    except (ScenarioError, OutputError) as err:
+        wanted = {} if inproc else {**deployment(scenario, set_ or []), **parse_on(on or [])}
+    except (ScenarioError, PlacementError) as err:
+        fail(str(err))
+    if inproc and on:
+        fail("--on places a distributed run's services on agents; drop --inproc")
+    if (connect or listen or config) and not wanted:
+        fail("--connect, --listen and --config reach the agents of a placed run: give --on (a local run needs none)")
+    if wanted and live is not None:
+        fail("--live serves a local run's recorder to Foxglove; a placed run has none here")
+    try:
+        if inproc:
+            result = evaluate(run_inproc(chosen))
+        elif wanted:
+            result = placed_run(chosen, wanted, out, connect, listen, config, not as_json, rt_priority)
+        else:
+            result = run_distributed(chosen, out, progress=not as_json, live=live, rt_priority=rt_priority)
+    except (ScenarioError, OutputError, PlacementError) as err:
         fail(str(err))
     except LaunchError as err:
         fail(str(err), code=1)
@@ -153,6 +179,51 @@ def run(
         err_console.print(f"[yellow]the run did not end cleanly:[/yellow]\n{escape(result['failure'])}", highlight=False)
     show(result, as_json)
     raise typer.Exit(128 + result["signal"] if "signal" in result else 0 if result["outcome"] == "ok" else 3)
+
+
+def placed_run(chosen, wanted: dict[str, str], out: Path, connect: list[str] | None, listen: list[str] | None,
+               config: Path | None, progress: bool, rt_priority: int | None) -> dict:
+    import zenoh
+
+    from ctm.placement import run_placed
+    from ctm.transport import zenoh_config
+
+    try:
+        session_config = zenoh_config(connect or (), listen or (), config)
+    except zenoh.ZError as err:
+        fail(f"Zenoh config: {err}")
+    return run_placed(chosen, wanted, out, session_config, progress=progress, rt_priority=rt_priority)
+
+
+@app.command()
+def agents(
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    config: ConfigOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print a JSON list")] = False,
+) -> None:
+    """List the agents on the network (`ctm agent` on each machine): name, labels, ctm version, cores, load, services."""
+    import zenoh
+    from rich.table import Table
+
+    from ctm.placement import agents_on
+    from ctm.transport import zenoh_config
+
+    try:
+        session_config = zenoh_config(connect or (), listen or (), config)
+    except zenoh.ZError as err:
+        fail(f"Zenoh config: {err}")
+    with zenoh.open(session_config) as session:
+        found = agents_on(session)
+    if as_json:
+        print(json.dumps([msgspec.to_builtins(agent) for agent in found]))
+        return
+    table = Table("name", "labels", "host", "ctm", "cores", "load", "services")
+    for agent in found:
+        table.add_row(agent.name, " ".join(f"{k}={v}" for k, v in agent.labels.items()), agent.host,
+                      f"{agent.version} ({agent.schema})", str(agent.cores), f"{agent.load:.2f}",
+                      " ".join(agent.services) or "-")
+    console.print(table)
 
 
 def show(result: dict, as_json: bool) -> None:
@@ -258,6 +329,11 @@ app.command("evaluate")(_evaluate.command)
 app.command("report")(_report.command)
 app.command("campaign")(_campaign.command)
 app.command("reproduce")(_reproduce.command)
+
+# One agent per machine, which starts the services of placed runs there (issue 8).
+from ctm import agent as _agent  # noqa: E402
+
+app.command("agent")(_agent.command)
 
 
 if __name__ == "__main__":

@@ -5,6 +5,9 @@ started side by side neither share a port nor, with run ids in every key, see ea
 messages. It shows a progress bar from the plant's `progress` lines once a run takes more than a
 second, stops every service if one fails (quoting its stderr) or when it is stopped itself (Ctrl-C,
 SIGTERM: the recorder then finalises the log), and evaluates the MCAP.
+
+Supervising, stopping, the bar and the outcome see the services through `Where`, so that a run
+placed on the agents of other machines (ctm.placement) goes through the same code.
 """
 
 from __future__ import annotations
@@ -21,13 +24,13 @@ import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Iterator, Protocol
 
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from common.keys import check_run_id
+from common.keys import SERVICES, check_run_id
 from common.metrics import evaluate
 from common.scenario import Scenario, to_json
 from common.setup import validate
@@ -61,21 +64,46 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
+def serve_command(service: str, spec: Path, run_id: str, peer_timeout: float, key_file: Path, transport: list[str],
+                  mcap: Path | None = None, live: int | None = None, rt_priority: int | None = None) -> list[str]:
+    """The `ctm serve` command line of one service; `transport` its Zenoh options (--connect, --config …)."""
+    argv = [sys.executable, "-m", "ctm.serve", service, str(spec), "--run", run_id, "--peer-timeout",
+            f"{peer_timeout:g}", "--key-file", str(key_file), *transport]
+    if service == "recorder":
+        return [*argv, "--out", str(mcap), *([] if live is None else ["--live", str(live)])]
+    priority = [] if rt_priority is None else ["--rt-priority", str(rt_priority)]  # None: the services' default
+    return [*argv, *(["--progress"] if service == "plant" else []), *priority]
+
+
 def commands(spec: Path, run_id: str, mcap: Path, endpoint: str, peer_timeout: float, key_file: Path,
              live: int | None = None, rt_priority: int | None = None) -> dict[str, list[str]]:
-    serve = [sys.executable, "-m", "ctm.serve"]
-    shared = [str(spec), "--run", run_id, "--peer-timeout", f"{peer_timeout:g}", "--key-file", str(key_file)]
-    priority = [] if rt_priority is None else ["--rt-priority", str(rt_priority)]  # None: the services' default
-    return {
-        "plant": [*serve, "plant", *shared, "--listen", endpoint, "--progress", *priority],
-        "controller": [*serve, "controller", *shared, "--connect", endpoint, *priority],
-        "recorder": [*serve, "recorder", *shared, "--connect", endpoint, "--out", str(mcap),
-                     *([] if live is None else ["--live", str(live)])],
-    }
+    """The three services on loopback: the plant listens on `endpoint`, the others connect to it."""
+    transport = {"plant": ["--listen", endpoint], "controller": ["--connect", endpoint],
+                 "recorder": ["--connect", endpoint]}
+    return {name: serve_command(name, spec, run_id, peer_timeout, key_file, transport[name], mcap, live, rt_priority)
+            for name in SERVICES}
+
+
+class Where(Protocol):
+    """Where a run's services run, as supervising, stopping and reporting them see it: processes
+    on this machine (`Services`) or on the agents of other machines (ctm.placement.Placed)."""
+
+    tick: int  # the plant's latest tick
+
+    def failed(self) -> list[str]: ...
+
+    def running(self) -> bool: ...
+
+    def returncode(self, name: str) -> int | None: ...
+
+    def tail(self, name: str) -> str: ...
+
+    def stop(self) -> None: ...
 
 
 class Services:
-    """The running service processes, their stderr files, and the plant's latest tick."""
+    """The running service processes, their stderr files, and the plant's latest tick (a `Where`;
+    an agent keeps one per service it started)."""
 
     def __init__(self, argv: dict[str, list[str]], scratch: Path) -> None:
         env = {k: v for k, v in os.environ.items() if k != "ZENOH_CONFIG"}  # a local run is self-contained
@@ -87,7 +115,8 @@ class Services:
                     cmd, env=env, stdin=subprocess.DEVNULL, stderr=err, text=True,
                     stdout=subprocess.PIPE if name == "plant" else subprocess.DEVNULL)
         self.tick = 0
-        threading.Thread(target=self._read_progress, daemon=True).start()
+        if "plant" in self.procs:
+            threading.Thread(target=self._read_progress, daemon=True).start()
 
     def _read_progress(self) -> None:
         for line in self.procs["plant"].stdout:
@@ -100,6 +129,9 @@ class Services:
 
     def running(self) -> bool:
         return any(proc.poll() is None for proc in self.procs.values())
+
+    def returncode(self, name: str) -> int | None:
+        return self.procs[name].poll()
 
     def tail(self, name: str) -> str:
         lines = self.stderr[name].read_text(errors="replace").strip().splitlines()[-TAIL_LINES:]
@@ -137,7 +169,7 @@ def progress_bar(enabled: bool, run_id: str, steps: int) -> Iterator[Callable[[i
         bar.stop()
 
 
-def supervise(services: Services, show: Callable[[int], None]) -> list[str]:
+def supervise(services: Where, show: Callable[[int], None]) -> list[str]:
     """Wait for every service to exit; at the first failure stop the rest. Returns the services
     that failed (none: all exited 0)."""
     while True:
@@ -150,9 +182,12 @@ def supervise(services: Services, show: Callable[[int], None]) -> list[str]:
         time.sleep(POLL_S)
 
 
-def failure_report(services: Services, failed: list[str]) -> str:
-    return "\n".join(f"  {name} exited with {services.procs[name].returncode}:\n{services.tail(name)}"
-                     for name in failed)
+def failure_report(services: Where, failed: list[str]) -> str:
+    return "\n".join(f"  {name} {ended(services.returncode(name))}:\n{services.tail(name)}" for name in failed)
+
+
+def ended(code: int | None) -> str:
+    return "was lost" if code is None else f"exited with {code}"
 
 
 @contextmanager
@@ -208,17 +243,34 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
         if key_file is None:
             key_file = Path(scratch) / "run.key"
             write_key(key_file)
-        services = Services(commands(spec, run_id, mcap, endpoint, peer_timeout, key_file, live, rt_priority),
-                            Path(scratch))
-        with signals_as_interrupt() as caught:
-            try:
-                with progress_bar(progress, run_id, scenario.steps) as show:
-                    failed = supervise(services, show)
-            except KeyboardInterrupt:
-                failed = []
-            finally:
+        argv = commands(spec, run_id, mcap, endpoint, peer_timeout, key_file, live, rt_priority)
+        services, failed, caught = supervised(lambda: Services(argv, Path(scratch)), run_id, scenario.steps, progress)
+        report = failure_report(services, failed) if services else ""
+        codes = {name: services.returncode(name) for name in failed}
+    return outcome(mcap, report, codes, caught)
+
+
+def supervised(start: Callable[[], Where], run_id: str, steps: int,
+               progress: bool) -> tuple[Where | None, list[str], list[int]]:
+    """Start the services, show the bar, wait for them (stopping the rest at the first failure), and
+    stop them all when done or when SIGTERM or Ctrl-C comes. Returns them (None if stopped before
+    they all started), those that failed, and the signal that stopped the run, if one did."""
+    services, failed = None, []
+    with signals_as_interrupt() as caught:
+        try:
+            services = start()
+            with progress_bar(progress, run_id, steps) as show:
+                failed = supervise(services, show)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            if services is not None:
                 services.stop()
-        report = failure_report(services, failed)
+    return services, failed, caught
+
+
+def outcome(mcap: Path, report: str, failed: dict[str, int | None], caught: list[int]) -> dict:
+    """The run's metrics and outcome from its log, with what failed and the signal that stopped it."""
     if not mcap.is_file():
         raise LaunchError(f"the distributed run failed before its recorder wrote a log:\n{report}")
     try:
@@ -231,7 +283,7 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
     if log.problems:
         result["problems"] = log.problems
     if failed:
-        result["failed"] = {name: services.procs[name].returncode for name in failed}
+        result["failed"] = failed
         result["failure"] = report
     if caught:
         result["signal"] = caught[0]

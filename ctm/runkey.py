@@ -13,9 +13,9 @@ from pathlib import Path
 from common.auth import RunKeyError, key_text, new_key, parse_key
 
 
-def write_key(path: Path) -> bytes:
-    """A new key, written to `path` (mode 0600); returns it."""
-    key = new_key()
+def write_key(path: Path, key: bytes | None = None) -> bytes:
+    """`key` (default: a new one), written to `path` (mode 0600); returns it."""
+    key = new_key() if key is None else key
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)

@@ -1,0 +1,291 @@
+"""Placed runs on loopback: `ctm agent` processes (a, b, c, and solo pinned to one core) as clients of
+a real router, `ctm agents` and `ctm run --on` as the operator types them, and the requests of the
+agent protocol sent by hand where they must be refused.
+
+Each agent keeps its runs' files under this module's directory (`--dir`), which also names every
+service process it starts: a service left running is found by that path.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import msgspec
+import numpy as np
+import psutil
+import pytest
+import zenoh
+
+import ctm
+from common.agents import (AgentInfo, Fetch, PlacementError, Start, Stop, decode, deployment, encode, loop_refusal,
+                           parse_on, place)
+from common.keys import agent_key, agent_log_key
+from common.messages import SCHEMA_HASH
+from common.metrics import evaluate
+from common.scenario import ScenarioError, load_scenario, to_json
+from ctm.inproc import run_inproc
+from ctm.launch import free_port
+from ctm.log import read_log
+from ctm.transport import zenoh_config
+
+DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
+CTM = [sys.executable, "-m", "ctm.cli"]
+AGENTS = ("a", "b", "c")
+
+
+def start(argv: Sequence[str], log: Path, prefix: Sequence[str] = ()) -> subprocess.Popen:
+    with open(log, "ab") as out:
+        return subprocess.Popen([*prefix, *argv], stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+
+def agent(name: str, endpoint: str, root: Path, prefix: Sequence[str] = (), *extra: str) -> subprocess.Popen:
+    """`ctm agent NAME`, a client of the router at `endpoint`, its runs under root/NAME."""
+    return start([*CTM, "agent", "--name", name, "--label", f"role={name}", "--config", str(DEPLOY / "agent.json5"),
+                  "--connect", endpoint, "--dir", str(root / name), *extra], root / f"{name}.log", prefix)
+
+
+def terminate(procs: Sequence[subprocess.Popen]) -> None:
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+    for proc in procs:
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def listed(endpoint: str, prefix: Sequence[str] = (), config: Path | None = None) -> list[dict]:
+    """`ctm agents --json`, as the operator types it."""
+    out = subprocess.run([*prefix, *CTM, "agents", "--connect", endpoint, *(["--config", str(config)] if config else []),
+                          "--json"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+def wait_for_agents(endpoint: str, names: Sequence[str], prefix: Sequence[str] = (), config: Path | None = None,
+                    timeout: float = 120) -> None:
+    """Once every agent in `names` is listed (each imports the stack first: seconds on a busy machine)."""
+    deadline = time.monotonic() + timeout
+    while not set(names) <= {entry["name"] for entry in listed(endpoint, prefix, config)}:
+        assert time.monotonic() < deadline, f"agents {names} not all up"
+        time.sleep(1)
+
+
+def serving(marker: Path) -> list[str]:
+    """The `ctm serve` processes (on any host: namespaces share the process table) whose command line names `marker`."""
+    found = []
+    for proc in psutil.process_iter(["cmdline"]):
+        line = " ".join(proc.info["cmdline"] or ())
+        if "ctm.serve" in line and str(marker) in line:
+            found.append(line)
+    return found
+
+
+def none_left(marker: Path, within: float) -> list[str]:
+    """Waits up to `within` s for the services naming `marker` to be gone; those still there."""
+    deadline = time.monotonic() + within
+    while (left := serving(marker)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return left
+
+
+def ticking(root: Path, agent_name: str, timeout: float = 120) -> Path:
+    """The MCAP that `agent_name`'s recorder is writing, once it has data in it: the run is under way."""
+    deadline = time.monotonic() + timeout
+    while not (found := [p for p in (root / agent_name).glob("run-*/*.mcap") if p.stat().st_size > 100_000]):
+        assert time.monotonic() < deadline, "the placed run never got going"
+        time.sleep(0.1)
+    return found[0]
+
+
+def placed_run(endpoint: str, out: Path, on: str, *sets: str, prefix: Sequence[str] = (),
+               config: Path | None = None) -> list[str]:
+    return [*prefix, *CTM, "run", "--on", on, "--connect", endpoint, "--out", str(out), "--json",
+            *(["--config", str(config)] if config else []), *(arg for s in sets for arg in ("--set", s))]
+
+
+def assert_metrics_equal(placed: dict, reference: dict) -> None:
+    """Every metric of the reference (per-joint ones to 1e-9), and beyond it only where the log is and where it ran."""
+    assert set(placed) - set(reference) == {"mcap", "placement"}
+    for key, value in reference.items():
+        if isinstance(value, list) and value and isinstance(value[0], float):
+            np.testing.assert_allclose(placed[key], value, rtol=0, atol=1e-9, err_msg=key)
+        else:
+            assert placed[key] == value, key
+
+
+@pytest.fixture(scope="module")
+def network(tmp_path_factory) -> Iterator[tuple[str, Path]]:
+    """A router and the agents a, b, c (and solo, pinned to core 0), yielded once `ctm agents` lists them."""
+    root = tmp_path_factory.mktemp("agents")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with ExitStack() as stack:
+        router = start([sys.executable, str(DEPLOY / "router.py"), "--listen", endpoint], root / "router.log")
+        agents = [agent(name, endpoint, root) for name in AGENTS]
+        pinned = shutil.which("taskset") is not None
+        if pinned:
+            agents.append(agent("solo", endpoint, root, ["taskset", "-c", "0"]))
+        stack.callback(terminate, [router])
+        stack.callback(terminate, agents)
+        wait_for_agents(endpoint, [*AGENTS, *(["solo"] if pinned else [])])
+        yield endpoint, root
+    assert not serving(root), "an agent left a service running when it stopped"
+
+
+def test_agents_are_listed_and_a_placed_run_equals_the_inprocess_run_with_its_log_here(network, tmp_path: Path) -> None:
+    endpoint, root = network
+    found = {entry["name"]: entry for entry in listed(endpoint)}
+    assert set(AGENTS) <= set(found)
+    assert all(found[name]["labels"] == {"role": name} and found[name]["version"] == ctm.__version__
+               and found[name]["schema"] == SCHEMA_HASH and found[name]["cores"] >= 1 for name in AGENTS)
+    out = tmp_path / "runs"
+    run = subprocess.run([*placed_run(endpoint, out, "plant=a,controller=b,recorder=c", "duration=1"),
+                          "--method", "PM"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    result = json.loads(run.stdout)
+    scenario = load_scenario("paper-2link", ["duration=1", "control.method=PM"])
+    assert_metrics_equal(result, evaluate(run_inproc(scenario)))
+    assert result["placement"] == {"plant": "a", "controller": "b", "recorder": "c"}
+    log = read_log(Path(result["mcap"]))
+    assert Path(result["mcap"]).parent == out and log.complete and log.trace.ticks == scenario.steps
+    # Brought back and checked, the log is forgotten where it was written, with all else of the run.
+    assert not [p for name in AGENTS for p in (root / name).iterdir()]
+
+
+def test_a_deploy_table_places_a_run_and_is_no_part_of_its_scenario(tmp_path: Path) -> None:
+    placed, bare, bad = (tmp_path / f"{name}.toml" for name in ("placed", "bare", "bad"))
+    placed.write_text('duration = 0.5\n[deploy]\nplant = "drive=true"\ncontroller = "b"\n')
+    bare.write_text("duration = 0.5\n")
+    bad.write_text("[deploy]\nplant = 3\n")
+    assert deployment(str(placed), ["deploy.recorder=c"]) == {"plant": "drive=true", "controller": "b", "recorder": "c"}
+    assert load_scenario(str(placed)) == load_scenario(str(bare))  # the same experiment, wherever it goes
+    with pytest.raises(ScenarioError, match=r"\$\.deploy\.plant"):
+        deployment(str(bad))
+
+
+def test_placement_picks_by_name_or_label_and_spreads_what_it_is_not_told() -> None:
+    def info(name: str, **labels: str) -> AgentInfo:
+        return AgentInfo(name=name, labels=labels, version=ctm.__version__, schema=SCHEMA_HASH, host="h", cores=2,
+                         load=0.0, services=[], loops=0)
+
+    agents = [info("a", drive="true"), info("b"), info("c")]
+    placed = place(parse_on(["plant=drive=true", "controller=b"]), agents, ctm.__version__, SCHEMA_HASH)
+    assert {service: agent.name for service, agent in placed.items()} == {"plant": "a", "controller": "b",
+                                                                          "recorder": "c"}
+    with pytest.raises(PlacementError, match=r"^plant=x: no agent named x; the agents on the network are "
+                                             r"a \(drive=true\), b, c$"):
+        place({"plant": "x"}, agents, ctm.__version__, SCHEMA_HASH)
+    with pytest.raises(PlacementError, match="agent a runs ctm 0.0.1"):
+        place({}, [msgspec.structs.replace(agents[0], version="0.0.1")], ctm.__version__, SCHEMA_HASH)
+    assert loop_refusal("a", "controller", "r", "realtime", ["r/plant"], 2) == ""
+    assert "needs a core of its own" in loop_refusal("a", "controller", "r", "realtime", ["r/plant"], 1)
+    assert loop_refusal("a", "recorder", "r", "realtime", ["r/plant"], 1) == ""
+
+
+def test_an_agent_that_is_not_there_is_one_line_naming_those_that_are(network, tmp_path: Path) -> None:
+    endpoint, _ = network
+    out = subprocess.run(placed_run(endpoint, tmp_path, "plant=nowhere", "duration=0.5"), capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert "plant=nowhere: no agent named nowhere; the agents on the network are a (role=a), b (role=b), c (role=c)" \
+        in out.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def refusal(session: zenoh.Session, key: str, payload: bytes | None) -> str:
+    """The error reply to one request (the test fails if it was carried out, or got no answer)."""
+    (reply,) = session.get(key, payload=payload, timeout=60)
+    assert reply.err is not None, f"{key} was carried out"
+    return reply.err.payload.to_bytes().decode()
+
+
+def test_an_agent_refuses_malformed_or_unfit_requests_saying_why_and_lives_on(network) -> None:
+    endpoint, root = network
+    scenario = load_scenario("paper-2link", ["duration=0.5"])
+    good = Start(run="by-hand", service="plant", scenario=to_json(scenario), key=bytes(32), version=ctm.__version__,
+                 schema=SCHEMA_HASH)
+    unstable = load_scenario("paper-2link", ["control.wc=2000"])
+    with zenoh.open(zenoh_config(connect=[endpoint], env={})) as session:
+        start, stop = agent_key("a", "start"), agent_key("a", "stop")
+        assert "a Start request needs a payload" in refusal(session, start, None)
+        assert "malformed Start request" in refusal(session, start, b"\xc1 not msgpack")
+        assert "`$.service`" in refusal(session, start, encode(msgspec.structs.replace(good, service="sh")))
+        assert "`$.key`" in refusal(session, start, encode(msgspec.structs.replace(good, key=b"short")))
+        assert "run id '../x'" in refusal(session, start, encode(msgspec.structs.replace(good, run="../x")))
+        assert "refuses the scenario of run by-hand: " in refusal(session, start, encode(
+            msgspec.structs.replace(good, scenario=b'{"duration": -1}')))
+        assert "stability check" in refusal(session, start, encode(msgspec.structs.replace(
+            good, scenario=to_json(unstable))))
+        assert "unknown drive 'nodrive'" in refusal(session, start, encode(msgspec.structs.replace(
+            good, scenario=to_json(load_scenario("paper-2link", ["plant.drive=nodrive"])))))
+        assert "the request comes from ctm 0.0.1" in refusal(session, start, encode(
+            msgspec.structs.replace(good, version="0.0.1")))
+        # No requester holds ctm/alive/launcher/by-hand: nobody would be there to stop the plant.
+        assert "no requester holds ctm/alive/launcher/by-hand" in refusal(session, start, encode(good))
+        assert "malformed Stop request" in refusal(session, stop, encode(Fetch(offset=0)))
+        assert "holds no recorder of run by-hand" in refusal(session, agent_log_key("a", "by-hand"),
+                                                             encode(Fetch(offset=0)))
+        (reply,) = session.get(agent_key("a", "info"), timeout=30)  # and it is still there
+        assert decode(AgentInfo, reply.ok.payload.to_bytes()).services == []
+        (reply,) = session.get(stop, payload=encode(Stop(run="by-hand", forget=True)), timeout=30)
+        assert reply.ok is not None  # stopping what is not there is no error
+    assert not serving(root)
+
+
+def test_a_second_realtime_loop_is_refused_where_the_cores_cannot_hold_it(network, tmp_path: Path) -> None:
+    endpoint, root = network
+    if shutil.which("taskset") is None:
+        pytest.skip("needs taskset to pin an agent to one core")
+    out = subprocess.run([*placed_run(endpoint, tmp_path, "plant=solo,controller=solo,recorder=c", "duration=2"),
+                          "--mode", "realtime"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2, out.stderr
+    assert "agent solo cannot take the controller of realtime run" in out.stderr
+    assert "/plant) on 1 core, and each realtime plant or controller needs a core of its own" in out.stderr
+    assert none_left(root, 30) == []  # the plant it had taken was stopped
+
+
+def test_the_agents_stop_a_placed_run_whose_requester_dies(network, tmp_path: Path) -> None:
+    endpoint, root = network
+    run = start(placed_run(endpoint, tmp_path, "plant=a,controller=b,recorder=c", "duration=60"), tmp_path / "run.log")
+    try:
+        mcap = ticking(root, "c")
+        run.kill()  # no goodbye: only its token goes
+        run.wait()
+        assert none_left(root, 60) == []
+    finally:
+        terminate([run])
+    # Stopped, not killed: the recorder finalised its log, which its agent keeps (nobody took it).
+    log = read_log(mcap)
+    assert log.complete and 0 < log.trace.ticks < 60_000
+
+
+def test_sigterm_to_a_local_run_stops_its_services_and_leaves_no_scratch_directory(tmp_path: Path) -> None:
+    scratch, out = tmp_path / "tmp", tmp_path / "runs"
+    scratch.mkdir()
+    run = subprocess.Popen([*CTM, "run", "paper-2link", "--set", "duration=60", "--out", str(out), "--json"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           env={**os.environ, "TMPDIR": str(scratch)})
+    try:
+        deadline = time.monotonic() + 120
+        while not any(p.stat().st_size > 100_000 for p in out.glob("*.mcap")):
+            assert time.monotonic() < deadline and run.poll() is None, run.stderr
+            time.sleep(0.1)
+        run.send_signal(signal.SIGTERM)
+        stdout, stderr = run.communicate(timeout=60)
+    finally:
+        terminate([run])
+    assert run.returncode == 128 + signal.SIGTERM, stderr
+    assert serving(scratch) == [] and list(scratch.iterdir()) == []
+    result = json.loads(stdout)
+    assert result["signal"] == signal.SIGTERM and read_log(Path(result["mcap"])).complete

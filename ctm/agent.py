@@ -19,6 +19,7 @@ wrong, never the agent's end.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import os
 import queue
 import shutil
@@ -28,7 +29,7 @@ import sys
 import tempfile
 import threading
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Callable, Iterator, Optional
 
@@ -96,7 +97,7 @@ class Job:
     process: Services
     service: str
     mode: str
-    told: bool = field(default=False)  # its exit was said in the agent's output
+    told: bool = False  # its exit was said in the agent's output
 
     def code(self) -> int | None:
         return self.process.returncode(self.service)
@@ -116,8 +117,6 @@ class Agent:
 
     def __init__(self, session: zenoh.Session, name: str, labels: dict[str, str], transport: Transport,
                  workdir: Path) -> None:
-        import zenoh
-
         self.session, self.name, self.labels = session, name, labels
         self.transport, self.workdir = transport, workdir
         self.runs: dict[str, dict[str, Job]] = {}
@@ -129,12 +128,17 @@ class Agent:
                     agent_key(name, "stop"): self.stop, f"{agent_key(name, 'runs')}/*": self.status,
                     f"{agent_key(name, 'log')}/*": self.log}
         self._declared = [session.declare_queryable(key, self._queued(handler)) for key, handler in handlers.items()]
-        self._declared.append(session.liveliness().declare_subscriber(
-            launcher_token("*"), lambda sample: self.inbox.put(
-                lambda: self.on_requester(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)), history=True))
+        self._declared.append(session.liveliness().declare_subscriber(launcher_token("*"), self._on_requester,
+                                                                      history=True))
         self._declared.append(session.liveliness().declare_token(agent_token(name)))
 
     # Callbacks: no Zenoh calls here, only the queue.
+    def _on_requester(self, sample: zenoh.Sample) -> None:
+        import zenoh
+
+        key, present = str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
+        self.inbox.put(lambda: self.on_requester(key, present))
+
     def _queued(self, handler: Callable[[zenoh.Query], list[tuple[str, msgspec.Struct]]]) -> Callable:
         return lambda query: self.inbox.put(lambda: self.answer(query, handler))
 
@@ -325,9 +329,8 @@ def serve_agent(name: str, labels: dict[str, str], config: zenoh.Config, transpo
     """Run the agent until SIGTERM or Ctrl-C; its exit code."""
     import zenoh
 
-    # The modules a start request needs, loaded now rather than on the first one.
-    import common.setup  # noqa: F401
-    import services.gateway.drives  # noqa: F401
+    for module in ("common.setup", "services.gateway.drives"):  # what a start needs: loaded now, not on the first
+        importlib.import_module(module)
 
     stopped = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -238,6 +238,9 @@ def show(result: dict, as_json: bool) -> None:
     if result.get("mode") == "realtime" or result.get("deadline_misses"):
         console.print(timing_line(result))
     console.print(outcome_line(result), highlight=False)
+    if result.get("placement"):
+        console.print("placed: " + ", ".join(f"{service} on {agent}" for service, agent in result["placement"].items()),
+                      highlight=False)
     if result.get("mcap"):
         console.print(f"log: {result['mcap']}")
 

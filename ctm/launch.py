@@ -40,6 +40,9 @@ from services.gateway.drives import check as check_drive
 
 PEER_TIMEOUT_S = 30.0  # generous: three services import the stack at once on a small machine
 POLL_S = 0.1
+# A service that fails takes the others down within a second or so (they see it go), and a plant
+# whose drive faults leaves only after the recorder: stopped at once, they would not say why.
+FAILURE_GRACE_S = 2.0
 SHOW_AFTER_S = 1.0
 TAIL_LINES = 15
 
@@ -170,10 +173,14 @@ def progress_bar(enabled: bool, run_id: str, steps: int) -> Iterator[Callable[[i
 
 
 def supervise(services: Where, show: Callable[[int], None]) -> list[str]:
-    """Wait for every service to exit; at the first failure stop the rest. Returns the services
-    that failed (none: all exited 0)."""
+    """Wait for every service to exit; at the first failure give the rest FAILURE_GRACE_S to end by
+    themselves, then stop them. Returns the services that failed (none: all exited 0)."""
     while True:
-        if failed := services.failed():
+        if services.failed():
+            deadline = time.monotonic() + FAILURE_GRACE_S
+            while services.running() and time.monotonic() < deadline:
+                time.sleep(POLL_S)
+            failed = services.failed()
             services.stop()
             return failed
         if not services.running():

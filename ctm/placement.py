@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
 
 import msgspec
+from rich.console import Console
 
 import ctm
 from common.agents import (AgentInfo, Fetch, LogChunk, PlacementError, RunStatus, ServiceStatus, Start, Started,
@@ -79,6 +80,9 @@ def agents_on(session: zenoh.Session, names: Sequence[str] = (), timeout: float 
                 continue  # not an agent of this protocol: leave it out
             if info is not None and info.name in seen:
                 infos[info.name] = info
+    for name in sorted(seen - infos.keys()):
+        Console(stderr=True).print(f"[yellow]warning:[/yellow] agent {name} is on the network but did not say what "
+                                   f"it is within {ANSWER_S:g} s: left out", highlight=False)
     return sorted(infos.values(), key=lambda info: info.name)
 
 
@@ -96,15 +100,16 @@ class Placed:
         self.started: list[str] = []
         self.status: dict[str, ServiceStatus] = {}
         self.lost: dict[str, str] = {}  # service → why it is gone without an exit code
-        self.gone: set[str] = set()  # agents whose token went
+        self.gone: set[str] = set()  # agents whose token is not there
         self._polling = threading.Event()
+        self._poller = threading.Thread(target=self._poll, daemon=True, name=f"polls {run}")
         self._watch = session.liveliness().declare_subscriber(agent_token("*"), self._on_agent_token)
 
     def _on_agent_token(self, sample: zenoh.Sample) -> None:  # a callback: no Zenoh calls
         import zenoh
 
-        if sample.kind == zenoh.SampleKind.DELETE:
-            self.gone.add(str(sample.key_expr).rsplit("/", 1)[1])
+        name = str(sample.key_expr).rsplit("/", 1)[1]
+        (self.gone.add if sample.kind == zenoh.SampleKind.DELETE else self.gone.discard)(name)
 
     def start(self) -> Placed:
         """Ask each agent for its service, loop first (a refusal then leaves less to undo); stop
@@ -117,7 +122,7 @@ class Placed:
             self.stop()
             raise
         self._polling.set()
-        threading.Thread(target=self._poll, daemon=True, name=f"polls {self.run}").start()
+        self._poller.start()
         return self
 
     def _poll(self) -> None:
@@ -126,9 +131,12 @@ class Placed:
             time.sleep(POLL_S)
 
     def refresh(self) -> None:
-        """Ask every agent of the run how its services are doing (all at once)."""
+        """Ask every agent of the run how its services are doing (all at once). A service is lost
+        when its agent's token has gone and the agent does not answer (a token alone may go and
+        come back with a link that was down for a moment)."""
         agents = {self.at[service] for service in self.started}
         pending = {agent: self.session.get(agent_status_key(agent, self.run), timeout=ANSWER_S) for agent in agents}
+        answered = set()
         for agent, replies in pending.items():
             for reply in replies:
                 try:
@@ -136,9 +144,10 @@ class Placed:
                 except ValueError:
                     continue
                 if status is not None:
+                    answered.add(agent)
                     self._update(agent, status)
         for service in self.started:
-            if self.at[service] in self.gone:
+            if self.at[service] in self.gone - answered:
                 self.lost.setdefault(service, f"agent {self.at[service]} went away")
 
     def _update(self, agent: str, status: RunStatus) -> None:
@@ -211,6 +220,8 @@ class Placed:
         """Stop polling; with `forget`, have the agents delete the run's files (the log included,
         once it is here), else they keep them until they stop."""
         self._polling.clear()
+        if self._poller.is_alive():
+            self._poller.join()  # its queries must not outlive the session
         self.tell(Stop(run=self.run, forget=forget))
         self._watch.undeclare()
 

@@ -42,15 +42,17 @@ CTM = [sys.executable, "-m", "ctm.cli"]
 AGENTS = ("a", "b", "c")
 
 
-def start(argv: Sequence[str], log: Path, prefix: Sequence[str] = ()) -> subprocess.Popen:
+def start(argv: Sequence[str], log: Path, prefix: Sequence[str] = (), cwd: Path | None = None) -> subprocess.Popen:
     with open(log, "ab") as out:
-        return subprocess.Popen([*prefix, *argv], stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        return subprocess.Popen([*prefix, *argv], stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                cwd=cwd)
 
 
-def agent(name: str, endpoint: str, root: Path, prefix: Sequence[str] = (), *extra: str) -> subprocess.Popen:
-    """`ctm agent NAME`, a client of the router at `endpoint`, its runs under root/NAME."""
+def agent(name: str, endpoint: str, root: Path, prefix: Sequence[str] = (), cwd: Path | None = None) -> subprocess.Popen:
+    """`ctm agent NAME`, a client of the router at `endpoint`, its runs under root/NAME (and in its
+    command lines: `serving(root)` finds its services)."""
     return start([*CTM, "agent", "--name", name, "--label", f"role={name}", "--config", str(DEPLOY / "agent.json5"),
-                  "--connect", endpoint, "--dir", str(root / name), *extra], root / f"{name}.log", prefix)
+                  "--connect", endpoint, "--dir", str(root / name)], root / f"{name}.log", prefix, cwd)
 
 
 def terminate(procs: Sequence[subprocess.Popen]) -> None:
@@ -100,11 +102,17 @@ def none_left(marker: Path, within: float) -> list[str]:
     return left
 
 
-def ticking(root: Path, agent_name: str, timeout: float = 120) -> Path:
-    """The MCAP that `agent_name`'s recorder is writing, once it has data in it: the run is under way."""
+def logs(root: Path, agent_name: str) -> set[Path]:
+    """The MCAPs that `agent_name`'s recorders wrote and it still holds."""
+    return set((root / agent_name).glob("run-*/*.mcap"))
+
+
+def ticking(root: Path, agent_name: str, old: set[Path], run: subprocess.Popen, timeout: float = 120) -> Path:
+    """The MCAP that `agent_name`'s recorder is writing for `run` (none of `old`), once it has data
+    in it: the run is under way."""
     deadline = time.monotonic() + timeout
-    while not (found := [p for p in (root / agent_name).glob("run-*/*.mcap") if p.stat().st_size > 100_000]):
-        assert time.monotonic() < deadline, "the placed run never got going"
+    while not (found := [p for p in logs(root, agent_name) - old if p.stat().st_size > 100_000]):
+        assert time.monotonic() < deadline and run.poll() is None, "the placed run never got going"
         time.sleep(0.1)
     return found[0]
 
@@ -257,9 +265,10 @@ def test_a_second_realtime_loop_is_refused_where_the_cores_cannot_hold_it(networ
 
 def test_the_agents_stop_a_placed_run_whose_requester_dies(network, tmp_path: Path) -> None:
     endpoint, root = network
+    old = logs(root, "c")
     run = start(placed_run(endpoint, tmp_path, "plant=a,controller=b,recorder=c", "duration=60"), tmp_path / "run.log")
     try:
-        mcap = ticking(root, "c")
+        mcap = ticking(root, "c", old, run)
         run.kill()  # no goodbye: only its token goes
         run.wait()
         assert none_left(root, 60) == []
@@ -268,6 +277,45 @@ def test_the_agents_stop_a_placed_run_whose_requester_dies(network, tmp_path: Pa
     # Stopped, not killed: the recorder finalised its log, which its agent keeps (nobody took it).
     log = read_log(mcap)
     assert log.complete and 0 < log.trace.ticks < 60_000
+
+
+def test_a_drive_known_only_where_the_plant_runs_is_checked_there_and_its_failure_comes_back(
+        network, tmp_path: Path) -> None:
+    """An agent started where toy_drives.py is (as a drive's module is on the drive's machine only):
+    it accepts the drive this machine does not have, whose bus fails at its 200th write; the plant's
+    last lines come back through the agent, quoted by the run, which stops the rest."""
+    endpoint, root = network
+    tests = Path(__file__).resolve().parent
+    drive = agent("rig", endpoint, root, cwd=tests)
+    try:
+        wait_for_agents(endpoint, ["rig"])
+        out = subprocess.run([*placed_run(endpoint, tmp_path, "plant=rig", "duration=5", "plant.drive=toy_drives:Faulty"),
+                              "--mode", "realtime"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    finally:
+        terminate([drive])
+    result = json.loads(out.stdout)
+    assert out.returncode == 3 and result["outcome"] == "aborted" and result["failed"]["plant"] == 1, out.stderr
+    assert "plant exited with 1:\n    (on agent rig)\n" in result["failure"] and "bus off" in result["failure"]
+    assert read_log(Path(result["mcap"])).complete and none_left(root, 30) == []
+
+
+def test_an_agent_stopped_mid_run_stops_its_services_and_the_run_says_so(network, tmp_path: Path) -> None:
+    endpoint, root = network
+    brain = agent("brain", endpoint, root)
+    try:
+        wait_for_agents(endpoint, ["brain"])
+        old = logs(root, "c")
+        run = start(placed_run(endpoint, tmp_path, "plant=a,controller=brain,recorder=c", "duration=60"),
+                    tmp_path / "run.log")
+        ticking(root, "c", old, run)
+        brain.terminate()
+        assert brain.wait(timeout=60) == 0
+        assert run.wait(timeout=120) == 3, (tmp_path / "run.log").read_text()
+    finally:
+        terminate([brain, run])
+    assert none_left(root, 30) == []
+    (mcap,) = tmp_path.glob("*.mcap")
+    assert "the controller of run" in [e for e in read_log(mcap).events if e["kind"] == "aborted"][-1]["detail"]
 
 
 def test_sigterm_to_a_local_run_stops_its_services_and_leaves_no_scratch_directory(tmp_path: Path) -> None:

@@ -1,0 +1,176 @@
+"""Placed runs across hosts: network namespaces, a router host linked to a drive host, a controller
+host and the operator's host (a veth pair and a /30 each, made by the test), an agent on every one
+of them, and `ctm run --on` typed on the operator's host. Needs root and iproute2; nothing leaves
+the machine. The namespaces share the process table and the file system, so the test sees every
+host's services, and the agents' --dir (the recorder's log is written on the router host and comes
+back over Zenoh into an --out no agent was told of).
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import signal
+import subprocess
+import sys
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import pytest
+
+from ctm.log import read_log
+from test_agent import (CTM, DEPLOY, listed, logs, none_left, placed_run, serving, start, terminate, ticking,
+                        wait_for_agents)
+from test_hosts import Host, ip, pytestmark as needs_root
+from test_secure import SECURE, deployment
+
+pytestmark = needs_root  # root and iproute2, or skip
+LEAVES = {"drive": ["--label", "drive=true"], "ctl": [], "desk": []}  # the hub (router host) has an agent too
+PORT = 7447
+
+
+@dataclass(frozen=True)
+class Star:
+    """The router host and the hosts linked to it: `router_at[name]` is the router's address as host `name` reaches it."""
+
+    hub: Host
+    hosts: dict[str, Host]
+    router_at: dict[str, str]
+
+    def prefix(self, name: str) -> list[str]:
+        return ["ip", "netns", "exec", (self.hub if name == "hub" else self.hosts[name]).netns]
+
+    def endpoint(self, name: str, protocol: str = "tcp") -> str:
+        return f"{protocol}/{self.router_at[name]}:{PORT}"
+
+
+@contextmanager
+def star(names: Sequence[str]) -> Iterator[Star]:
+    tag = secrets.token_hex(3)
+    net = int(tag[:2], 16)  # a /24 of our own, per test, inside namespaces nobody else sees
+    hub = Host(f"ctm-{tag}-hub", "lo", "127.0.0.1")
+    hosts = {name: Host(f"ctm-{tag}-{name}", f"ctm{tag}{i}", f"10.214.{net}.{4 * i + 2}") for i, name in enumerate(names)}
+    router_at = {"hub": "127.0.0.1", **{name: f"10.214.{net}.{4 * i + 1}" for i, name in enumerate(names)}}
+    try:
+        for host in (hub, *hosts.values()):
+            ip("netns", "add", host.netns)
+            ip("-n", host.netns, "link", "set", "lo", "up")
+        for i, (name, host) in enumerate(hosts.items()):
+            ip("link", "add", f"ctm{tag}h{i}", "netns", hub.netns, "type", "veth", "peer", "name", host.device,
+               "netns", host.netns)
+            for netns, device, address in ((hub.netns, f"ctm{tag}h{i}", router_at[name]),
+                                           (host.netns, host.device, host.address)):
+                ip("-n", netns, "addr", "add", f"{address}/30", "dev", device)
+                ip("-n", netns, "link", "set", device, "up")
+        yield Star(hub, hosts, router_at)
+    finally:
+        for host in (hub, *hosts.values()):
+            subprocess.run(["ip", "netns", "del", host.netns], capture_output=True)
+
+
+@pytest.fixture(scope="module")
+def hosts(tmp_path_factory) -> Iterator[tuple[Star, Path]]:
+    """The router and an agent on the router host ("hub"), on the drive host ("drive", labelled
+    drive=true), on the controller host ("ctl") and on the operator's ("desk"), once listed."""
+    root = tmp_path_factory.mktemp("hosts")
+    with star(list(LEAVES)) as net, ExitStack() as stack:
+        router = start([*net.prefix("hub"), sys.executable, str(DEPLOY / "router.py"), "--listen",
+                        f"tcp/0.0.0.0:{PORT}"], root / "router.log")
+        agents = [start([*net.prefix(name), *CTM, "agent", "--name", name, *extra, "--config",
+                         str(DEPLOY / "agent.json5"), "--connect", net.endpoint(name), "--dir", str(root / name)],
+                        root / f"{name}.log") for name, extra in {"hub": [], **LEAVES}.items()]
+        stack.callback(terminate, [router])
+        stack.callback(terminate, agents)
+        wait_for_agents(net.endpoint("desk"), ["hub", *LEAVES], net.prefix("desk"))
+        yield net, root
+    assert not serving(root)
+
+
+def test_a_placed_realtime_run_across_hosts_counts_its_misses_and_brings_its_log_back(hosts, tmp_path: Path) -> None:
+    net, _ = hosts
+    out = tmp_path / "runs"
+    run = subprocess.run([*placed_run(net.endpoint("desk"), out, "plant=drive=true,controller=ctl,recorder=hub",
+                                      prefix=net.prefix("desk")), "paper-panda6", "--mode", "realtime"],
+                         capture_output=True, text=True, timeout=300)
+    result = json.loads(run.stdout)
+    # Both cores are shared by four hosts' agents, the router, the loop and the recorder (and in CI
+    # by whatever else runs): the run may be degraded by its misses, never fail.
+    assert run.returncode == (0 if result["outcome"] == "ok" else 3) and result["outcome"] in ("ok", "degraded"), \
+        run.stderr
+    assert result["placement"] == {"plant": "drive", "controller": "ctl", "recorder": "hub"}
+    log = read_log(Path(result["mcap"]))
+    end = next(e for e in log.events if e["kind"] == "end")
+    assert Path(result["mcap"]).parent == out and log.complete and end["seq"] == 10_000
+    assert result["deadline_misses"] == end["counts"]["missed"]
+    print(f"placed realtime paper-panda6: {result['deadline_misses']} of 10000 deadlines missed, round trip "
+          f"p50/p99/max {result['rtt_us']['p50']:.0f}/{result['rtt_us']['p99']:.0f}/{result['rtt_us']['max']:.0f} µs")
+
+
+def test_sigterm_to_a_placed_run_leaves_no_service_on_any_host_and_its_log_finalised_here(hosts,
+                                                                                         tmp_path: Path) -> None:
+    net, root = hosts
+    out = tmp_path / "runs"
+    old = logs(root, "hub")
+    run = start(placed_run(net.endpoint("desk"), out, "plant=drive,controller=ctl,recorder=hub", "duration=60",
+                           prefix=net.prefix("desk")), tmp_path / "run.log")  # `ip netns exec` execs ctm: its pid
+    try:
+        ticking(root, "hub", old, run)
+        run.send_signal(signal.SIGTERM)
+        assert none_left(root, 5) == []
+        assert run.wait(timeout=60) == 128 + signal.SIGTERM, (tmp_path / "run.log").read_text()
+    finally:
+        terminate([run])
+    (mcap,) = out.glob("*.mcap")
+    log = read_log(mcap)
+    assert log.complete and 0 < log.trace.ticks < 60_000
+
+
+def ask_to_start(net: Star, root: Path, who: str, timeout: float) -> subprocess.CompletedProcess:
+    """From the operator's host, with `who`'s certificate: a Start the agent on the drive host would
+    carry out (a valid request, its requester's token declared), and what came back within `timeout` s."""
+    script = f"""
+import zenoh, ctm
+from common.agents import Start, encode
+from common.keys import agent_key, launcher_token
+from common.messages import SCHEMA_HASH
+from common.scenario import load_scenario, to_json
+from ctm.transport import zenoh_config
+with zenoh.open(zenoh_config([{net.endpoint('desk', 'tls')!r}], (), {str(root / f'{who}.json5')!r})) as session:
+    token = session.liveliness().declare_token(launcher_token("not-yours"))
+    request = Start(run="not-yours", service="plant", scenario=to_json(load_scenario("paper-2link")), key=bytes(32),
+                    version=ctm.__version__, schema=SCHEMA_HASH)
+    for reply in session.get(agent_key("drive", "start"), payload=encode(request), timeout={timeout}):
+        print("ok" if reply.ok is not None else "refused: " + reply.err.payload.to_bytes().decode())
+"""
+    return subprocess.run([*net.prefix("desk"), sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_in_the_secured_deployment_a_strangers_launch_request_is_refused(tmp_path: Path) -> None:
+    with star(["drive", "desk"]) as net, ExitStack() as stack:
+        root = deployment(tmp_path, "tls/ROUTER_HOST:7447")  # each host's --connect names its own way there
+        subprocess.run([sys.executable, str(SECURE / "certs.py"), str(root / "certs"), "--service", "agent",
+                        *(arg for address in net.router_at.values() for arg in ("--router-host", address))],
+                       check=True, stdout=subprocess.DEVNULL)
+        router = start([*net.prefix("hub"), sys.executable, str(SECURE.parent / "router.py"), str(root / "router.json5"),
+                        "--listen", f"tls/0.0.0.0:{PORT}"], root / "router.log")
+        drive = start([*net.prefix("drive"), *CTM, "agent", "--name", "drive", "--config", str(root / "agent.json5"),
+                       "--service-configs", str(root), "--connect", net.endpoint("drive", "tls"),
+                       "--dir", str(root / "drive")], root / "drive.log")
+        stack.callback(terminate, [router, drive])
+        operator = root / "operator.json5"
+        wait_for_agents(net.endpoint("desk", "tls"), ["drive"], net.prefix("desk"), operator)
+        # A stranger (signed by the CA, named by no policy) and a service's certificate get no answer
+        # at all: the router drops their requests, and they do not even see the agent.
+        for who in ("intruder", "recorder"):
+            asked = ask_to_start(net, root, who, 3)
+            assert asked.returncode == 0 and asked.stdout == "", asked.stderr
+            assert listed(net.endpoint("desk", "tls"), net.prefix("desk"), root / f"{who}.json5") == []
+        # The operator's same request is carried out, and its plant stopped once the operator's
+        # session, with its token, has gone.
+        asked = ask_to_start(net, root, "operator", 60)  # the agent checks the scenario first
+        assert asked.stdout == "ok\n", asked.stderr
+        assert "started the plant of run not-yours" in (root / "drive.log").read_text()
+        assert none_left(root, 30) == []

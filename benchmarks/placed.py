@@ -1,0 +1,90 @@
+"""A realtime run placed by `ctm run --on` next to the same services started by hand, over the same hosts.
+
+The hosts are network namespaces (those of tests/test_agent_hosts.py: a router host "hub", a drive
+host, a controller host and the operator's "desk", an agent on each); in alternating rounds, the
+run placed from the operator's host (plant on the drive host, controller on the controller host,
+recorder on the hub), then `ctm serve` started by hand on the same hosts with the same configs and
+router. Reports each round's deadline misses, round trip and wall time. Needs root and iproute2.
+
+    sudo python benchmarks/placed.py [--rounds 3] [--seconds 10] [--scenario paper-panda6]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from contextlib import ExitStack
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the hosts are the tests'
+
+from common.metrics import evaluate  # noqa: E402
+from common.scenario import load_scenario, to_json  # noqa: E402
+from ctm.log import read_log  # noqa: E402
+from ctm.runkey import write_key  # noqa: E402
+from test_agent import CTM, DEPLOY, placed_run, start, terminate, wait_for_agents  # noqa: E402
+from test_agent_hosts import LEAVES, PORT, Star, star  # noqa: E402
+
+PLACEMENT = {"plant": "drive", "controller": "ctl", "recorder": "hub"}
+
+
+def placed(net: Star, root: Path, scenario: str, sets: list[str]) -> dict:
+    on = ",".join(f"{service}={host}" for service, host in PLACEMENT.items())
+    out = subprocess.run([*placed_run(net.endpoint("desk"), root / "placed", on, *sets, prefix=net.prefix("desk")),
+                          scenario], capture_output=True, text=True, timeout=600)
+    return json.loads(out.stdout)
+
+
+def by_hand(net: Star, root: Path, spec: Path, run: str) -> dict:
+    key, mcap = root / f"{run}.key", root / f"{run}.mcap"
+    write_key(key)
+    shared = [str(spec), "--run", run, "--peer-timeout", "60", "--key-file", str(key), "--config",
+              str(DEPLOY / "agent.json5")]
+    procs = [subprocess.Popen([*net.prefix(host), sys.executable, "-m", "ctm.serve", service, *shared, "--connect",
+                               net.endpoint(host), *(["--out", str(mcap)] if service == "recorder" else [])],
+                              stderr=subprocess.DEVNULL) for service, host in PLACEMENT.items()]
+    for proc in procs:
+        proc.wait(timeout=600)
+    log = read_log(mcap)
+    return evaluate(log.trace, complete=log.complete)
+
+
+def line(way: str, round_: int, result: dict, seconds: float) -> str:
+    rtt = result["rtt_us"]
+    return (f"{way:8} round {round_}: {result['deadline_misses']:5} of {result['steps']} deadlines missed, round trip "
+            f"p50/p99/max {rtt['p50']:.0f}/{rtt['p99']:.0f}/{rtt['max']:.0f} µs, wall {seconds:.1f} s")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--scenario", default="paper-panda6")
+    args = parser.parse_args()
+    sets = [f"duration={args.seconds:g}", "clock.mode=realtime"]
+    with tempfile.TemporaryDirectory() as scratch, star(list(LEAVES)) as net, ExitStack() as stack:
+        root = Path(scratch)
+        router = start([*net.prefix("hub"), sys.executable, str(DEPLOY / "router.py"), "--listen",
+                        f"tcp/0.0.0.0:{PORT}"], root / "router.log")
+        agents = [start([*net.prefix(name), *CTM, "agent", "--name", name, *extra, "--config",
+                         str(DEPLOY / "agent.json5"), "--connect", net.endpoint(name), "--dir", str(root / name)],
+                        root / f"{name}.log") for name, extra in {"hub": [], **LEAVES}.items()]
+        stack.callback(terminate, [router])
+        stack.callback(terminate, agents)
+        wait_for_agents(net.endpoint("desk"), ["hub", *LEAVES], net.prefix("desk"))
+        spec = root / "scenario.json"
+        spec.write_bytes(to_json(load_scenario(args.scenario, sets)))
+        for round_ in range(args.rounds):
+            for way, run in (("placed", lambda: placed(net, root, args.scenario, sets)),
+                             ("by hand", lambda: by_hand(net, root, spec, f"by-hand-{round_}"))):
+                started = time.monotonic()
+                result = run()
+                print(line(way, round_, result, time.monotonic() - started), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -9,11 +9,10 @@ from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
+import msgspec
 import typer
 from rich.console import Console
 from rich.markup import escape
-
-import msgspec
 
 from common.scenario import ScenarioError, builtin_names, load_scenario
 from ctm.serve import ConfigOpt, ConnectOpt, ListenOpt, serve
@@ -181,18 +180,24 @@ def run(
     raise typer.Exit(128 + result["signal"] if "signal" in result else 0 if result["outcome"] == "ok" else 3)
 
 
-def placed_run(chosen, wanted: dict[str, str], out: Path, connect: list[str] | None, listen: list[str] | None,
-               config: Path | None, progress: bool, rt_priority: int | None) -> dict:
+def zenoh_options(connect: list[str] | None, listen: list[str] | None, config: Path | None):
+    """The Zenoh config of --connect, --listen and --config (or $ZENOH_CONFIG), or a clean exit naming the problem."""
     import zenoh
 
-    from ctm.placement import run_placed
     from ctm.transport import zenoh_config
 
     try:
-        session_config = zenoh_config(connect or (), listen or (), config)
+        return zenoh_config(connect or (), listen or (), config)
     except zenoh.ZError as err:
         fail(f"Zenoh config: {err}")
-    return run_placed(chosen, wanted, out, session_config, progress=progress, rt_priority=rt_priority)
+
+
+def placed_run(chosen, wanted: dict[str, str], out: Path, connect: list[str] | None, listen: list[str] | None,
+               config: Path | None, progress: bool, rt_priority: int | None) -> dict:
+    from ctm.placement import run_placed
+
+    return run_placed(chosen, wanted, out, zenoh_options(connect, listen, config), progress=progress,
+                      rt_priority=rt_priority)
 
 
 @app.command()
@@ -202,21 +207,26 @@ def agents(
     config: ConfigOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON list")] = False,
 ) -> None:
-    """List the agents on the network (`ctm agent` on each machine): name, labels, ctm version, cores, load, services."""
+    """List the agents on the network (`ctm agent` on each machine): name, labels, ctm version, cores, load, services.
+
+    Exits 0 (an empty list too), 1 if the network cannot be reached (a client config whose router is not there)."""
     import zenoh
     from rich.table import Table
 
+    from common.agents import describe
     from ctm.placement import agents_on
-    from ctm.transport import zenoh_config
 
     try:
-        session_config = zenoh_config(connect or (), listen or (), config)
+        session = zenoh.open(zenoh_options(connect, listen, config))
     except zenoh.ZError as err:
-        fail(f"Zenoh config: {err}")
-    with zenoh.open(session_config) as session:
+        fail(f"cannot reach the agents' network: {err}", code=1)
+    with session:
         found = agents_on(session)
     if as_json:
         print(json.dumps([msgspec.to_builtins(agent) for agent in found]))
+        return
+    if not found:
+        console.print(describe(found), highlight=False)
         return
     table = Table("name", "labels", "host", "ctm", "cores", "load", "services")
     for agent in found:

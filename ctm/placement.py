@@ -202,7 +202,7 @@ class Placed:
             with open(part, "wb") as out:
                 while offset < size:
                     chunk = ask(self.session, agent_log_key(agent, self.run), Fetch(offset=offset), LogChunk)
-                    if chunk.offset != offset or not chunk.data and chunk.size > offset:
+                    if chunk.offset != offset or (not chunk.data and chunk.size > offset):
                         raise LaunchError(f"asked for byte {offset}, got {len(chunk.data)} from byte {chunk.offset}")
                     out.write(chunk.data)
                     sha256.update(chunk.data)
@@ -239,7 +239,11 @@ def run_placed(scenario: Scenario, wanted: dict[str, str], out_dir: Path, config
     check_output(Path(out_dir))
     run_id = check_run_id(run_id or new_run_id(scenario))
     mcap = Path(out_dir) / f"{run_id}.mcap"
-    with zenoh.open(config) as session:
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as err:
+        raise LaunchError(f"cannot reach the agents' network: {err}") from None
+    with session:
         token = session.liveliness().declare_token(launcher_token(run_id))
         agents = agents_on(session, [selector for selector in wanted.values() if "=" not in selector])
         placed = Placed(session, run_id, scenario, place(wanted, agents, ctm.__version__, SCHEMA_HASH),

@@ -13,6 +13,7 @@ import secrets
 import signal
 import subprocess
 import sys
+import time
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -118,7 +119,9 @@ def test_sigterm_to_a_placed_run_leaves_no_service_on_any_host_and_its_log_final
     try:
         ticking(root, "hub", old, run)
         run.send_signal(signal.SIGTERM)
+        signalled = time.monotonic()
         assert none_left(root, 5) == []
+        print(f"SIGTERM to a placed run: no service left on any host {time.monotonic() - signalled:.2f} s later")
         assert run.wait(timeout=60) == 128 + signal.SIGTERM, (tmp_path / "run.log").read_text()
     finally:
         terminate([run])

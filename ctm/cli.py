@@ -9,12 +9,13 @@ from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
+import msgspec
 import typer
 from rich.console import Console
 from rich.markup import escape
 
 from common.scenario import ScenarioError, builtin_names, load_scenario
-from ctm.serve import serve
+from ctm.serve import ConfigOpt, ConnectOpt, ListenOpt, serve
 from services.cia402.command import emulate as emulate_cia402
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
@@ -134,11 +135,21 @@ def run(
     rt_priority: Annotated[Optional[int], typer.Option(
         "--rt-priority", min=0, max=99, help="SCHED_FIFO priority of a realtime plant and controller "
                                               "(default 20 where allowed; 0: normal scheduling)")] = None,
+    on: Annotated[Optional[list[str]], typer.Option(
+        "--on", help="place the services on agents (`ctm agents`): plant=NAME,controller=NAME,recorder=NAME, each "
+                     "an agent's name or LABEL=VALUE (plant=drive=true); also a [deploy] table in the scenario")] = None,
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    config: ConfigOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
 ) -> None:
     """Run a scenario and print its per-joint metrics and outcome. Exits 0 if the outcome is ok, 3 if
     it is degraded, safe-state or aborted, 2 for invalid input, 1 if the run failed before it had a
-    log, 130 or 143 if Ctrl-C or SIGTERM stopped it (after finalising the log)."""
+    log, 130 or 143 if Ctrl-C or SIGTERM stopped it (after finalising the log).
+
+    With --on (or a [deploy] table) the agents of other machines start the services, and the log
+    comes back into --out here; --connect/--listen/--config are this command's Zenoh to reach them."""
+    from common.agents import PlacementError, deployment, parse_on
     from common.metrics import evaluate
     from ctm.inproc import run_inproc
     from ctm.launch import LaunchError, OutputError, run_distributed
@@ -147,9 +158,23 @@ def run(
         fail("--live shows a distributed run; drop --inproc")
     chosen = scenario_from_cli(scenario, method, set_, mode, allow_unstable, drive)
     try:
-        result = (evaluate(run_inproc(chosen)) if inproc
-                  else run_distributed(chosen, out, progress=not as_json, live=live, rt_priority=rt_priority))
-    except (ScenarioError, OutputError) as err:
+        wanted = {} if inproc else {**deployment(scenario, set_ or []), **parse_on(on or [])}
+    except (ScenarioError, PlacementError) as err:
+        fail(str(err))
+    if inproc and on:
+        fail("--on places a distributed run's services on agents; drop --inproc")
+    if (connect or listen or config) and not wanted:
+        fail("--connect, --listen and --config reach the agents of a placed run: give --on (a local run needs none)")
+    if wanted and live is not None:
+        fail("--live serves a local run's recorder to Foxglove; a placed run has none here")
+    try:
+        if inproc:
+            result = evaluate(run_inproc(chosen))
+        elif wanted:
+            result = placed_run(chosen, wanted, out, connect, listen, config, not as_json, rt_priority)
+        else:
+            result = run_distributed(chosen, out, progress=not as_json, live=live, rt_priority=rt_priority)
+    except (ScenarioError, OutputError, PlacementError) as err:
         fail(str(err))
     except LaunchError as err:
         fail(str(err), code=1)
@@ -157,6 +182,62 @@ def run(
         err_console.print(f"[yellow]the run did not end cleanly:[/yellow]\n{escape(result['failure'])}", highlight=False)
     show(result, as_json)
     raise typer.Exit(128 + result["signal"] if "signal" in result else 0 if result["outcome"] == "ok" else 3)
+
+
+def zenoh_options(connect: list[str] | None, listen: list[str] | None, config: Path | None):
+    """The Zenoh config of --connect, --listen and --config (or $ZENOH_CONFIG), or a clean exit naming the problem."""
+    import zenoh
+
+    from ctm.transport import zenoh_config
+
+    try:
+        return zenoh_config(connect or (), listen or (), config)
+    except zenoh.ZError as err:
+        fail(f"Zenoh config: {err}")
+
+
+def placed_run(chosen, wanted: dict[str, str], out: Path, connect: list[str] | None, listen: list[str] | None,
+               config: Path | None, progress: bool, rt_priority: int | None) -> dict:
+    from ctm.placement import run_placed
+
+    return run_placed(chosen, wanted, out, zenoh_options(connect, listen, config), progress=progress,
+                      rt_priority=rt_priority)
+
+
+@app.command()
+def agents(
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    config: ConfigOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print a JSON list")] = False,
+) -> None:
+    """List the agents on the network (`ctm agent` on each machine): name, labels, ctm version, cores, load, services.
+
+    Exits 0 (an empty list too), 1 if the network cannot be reached (a client config whose router is not there)."""
+    import zenoh
+    from rich.table import Table
+
+    from common.agents import describe
+    from ctm.placement import agents_on
+
+    try:
+        session = zenoh.open(zenoh_options(connect, listen, config))
+    except zenoh.ZError as err:
+        fail(f"cannot reach the agents' network: {err}", code=1)
+    with session:
+        found = agents_on(session)
+    if as_json:
+        print(json.dumps([msgspec.to_builtins(agent) for agent in found]))
+        return
+    if not found:
+        console.print(describe(found), highlight=False)
+        return
+    table = Table("name", "labels", "host", "ctm", "cores", "load", "services")
+    for agent in found:
+        table.add_row(agent.name, " ".join(f"{k}={v}" for k, v in agent.labels.items()), agent.host,
+                      f"{agent.version} ({agent.schema})", str(agent.cores), f"{agent.load:.2f}",
+                      " ".join(agent.services) or "-")
+    console.print(table)
 
 
 def show(result: dict, as_json: bool) -> None:
@@ -171,6 +252,9 @@ def show(result: dict, as_json: bool) -> None:
     if result.get("mode") == "realtime" or result.get("deadline_misses"):
         console.print(timing_line(result))
     console.print(outcome_line(result), highlight=False, soft_wrap=True)
+    if result.get("placement"):
+        console.print("placed: " + ", ".join(f"{service} on {agent}" for service, agent in result["placement"].items()),
+                      highlight=False, soft_wrap=True)
     if result.get("mcap"):
         console.print(f"log: {result['mcap']}", highlight=False, soft_wrap=True)
 
@@ -265,6 +349,11 @@ app.command("campaign")(_campaign.command)
 app.command("reproduce")(_reproduce.command)
 app.command("bench")(_bench.command)
 app.command("layout")(_layout.command)
+
+# One agent per machine, which starts the services of placed runs there (issue 8).
+from ctm import agent as _agent  # noqa: E402
+
+app.command("agent")(_agent.command)
 
 
 if __name__ == "__main__":

@@ -5,6 +5,9 @@ started side by side neither share a port nor, with run ids in every key, see ea
 messages. It shows a progress bar from the plant's `progress` lines once a run takes more than a
 second, stops every service if one fails (quoting its stderr) or when it is stopped itself (Ctrl-C,
 SIGTERM: the recorder then finalises the log), and evaluates the MCAP.
+
+Supervising, stopping, the bar and the outcome see the services through `Where`, so that a run
+placed on the agents of other machines (ctm.placement) goes through the same code.
 """
 
 from __future__ import annotations
@@ -18,13 +21,13 @@ import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Iterator, Protocol
 
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from common.keys import check_run_id
+from common.keys import SERVICES, check_run_id
 from common.metrics import evaluate
 from common.scenario import Scenario, to_json
 from common.setup import validate
@@ -36,6 +39,9 @@ from services.gateway.drives import check as check_drive
 
 PEER_TIMEOUT_S = 30.0  # generous: three services import the stack at once on a small machine
 POLL_S = 0.1
+# A service that fails takes the others down within a second or so (they see it go), and a plant
+# whose drive faults leaves only after the recorder: stopped at once, they would not say why.
+FAILURE_GRACE_S = 2.0
 SHOW_AFTER_S = 1.0
 TAIL_LINES = 15
 
@@ -60,21 +66,48 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
+def serve_command(service: str, spec: Path, run_id: str, peer_timeout: float, key_file: Path, transport: list[str],
+                  mcap: Path | None = None, live: int | None = None, rt_priority: int | None = None) -> list[str]:
+    """The `ctm serve` arguments of one service; `transport` its Zenoh options (--connect, --config …)."""
+    argv = [service, str(spec), "--run", run_id, "--peer-timeout", f"{peer_timeout:g}", "--key-file", str(key_file),
+            *transport]
+    if service == "recorder":
+        return [*argv, "--out", str(mcap), *([] if live is None else ["--live", str(live)])]
+    priority = [] if rt_priority is None else ["--rt-priority", str(rt_priority)]  # None: the services' default
+    return [*argv, *(["--progress"] if service == "plant" else []), *priority]
+
+
 def commands(spec: Path, run_id: str, mcap: Path, endpoint: str, peer_timeout: float, key_file: Path,
              live: int | None = None, rt_priority: int | None = None) -> dict[str, list[str]]:
-    """The arguments of `ctm serve` for each service of a local run."""
-    shared = [str(spec), "--run", run_id, "--peer-timeout", f"{peer_timeout:g}", "--key-file", str(key_file)]
-    priority = [] if rt_priority is None else ["--rt-priority", str(rt_priority)]  # None: the services' default
-    return {
-        "plant": ["plant", *shared, "--listen", endpoint, "--progress", *priority],
-        "controller": ["controller", *shared, "--connect", endpoint, *priority],
-        "recorder": ["recorder", *shared, "--connect", endpoint, "--out", str(mcap),
-                     *([] if live is None else ["--live", str(live)])],
-    }
+    """The three services on loopback: the plant listens on `endpoint`, the others connect to it."""
+    transport = {"plant": ["--listen", endpoint], "controller": ["--connect", endpoint],
+                 "recorder": ["--connect", endpoint]}
+    return {name: serve_command(name, spec, run_id, peer_timeout, key_file, transport[name], mcap, live, rt_priority)
+            for name in SERVICES}
+
+
+class Where(Protocol):
+    """Where a run's services run, as supervising, stopping and reporting them see it: processes
+    on this machine (`Services`) or on the agents of other machines (ctm.placement.Placed)."""
+
+    tick: int  # the plant's latest tick
+
+    def failed(self) -> list[str]: ...
+
+    def running(self) -> bool: ...
+
+    def returncode(self, name: str) -> int | None: ...
+
+    def tail(self, name: str) -> str: ...
+
+    def stop(self) -> None: ...
+
+    def sample_rss(self) -> None: ...  # what each service holds resident, into `rss_mb` (where it can tell)
 
 
 class Services:
-    """The running service processes (ctm.forkserver), their output files, and the plant's latest tick."""
+    """The running service processes (ctm.forkserver), their output files, and the plant's latest
+    tick (a `Where`; an agent keeps one per service it started)."""
 
     def __init__(self, args: dict[str, list[str]], scratch: Path) -> None:
         self.stderr = {name: scratch / f"{name}.stderr" for name in args}
@@ -83,7 +116,8 @@ class Services:
                       for name, arguments in args.items()}
         self.tick = 0
         self.rss_mb: dict[str, float] = {}
-        threading.Thread(target=self._read_progress, daemon=True).start()
+        if "plant" in self.procs:
+            threading.Thread(target=self._read_progress, daemon=True).start()
 
     def _read_progress(self) -> None:
         """Follow the plant's `progress <tick> <ticks>` lines as it writes them."""
@@ -119,6 +153,9 @@ class Services:
 
     def running(self) -> bool:
         return any(proc.poll() is None for proc in self.procs.values())
+
+    def returncode(self, name: str) -> int | None:
+        return self.procs[name].poll()
 
     def tail(self, name: str) -> str:
         lines = self.stderr[name].read_text(errors="replace").strip().splitlines()[-TAIL_LINES:]
@@ -156,11 +193,15 @@ def progress_bar(enabled: bool, run_id: str, steps: int) -> Iterator[Callable[[i
         bar.stop()
 
 
-def supervise(services: Services, show: Callable[[int], None]) -> list[str]:
-    """Wait for every service to exit; at the first failure stop the rest. Returns the services
-    that failed (none: all exited 0)."""
+def supervise(services: Where, show: Callable[[int], None]) -> list[str]:
+    """Wait for every service to exit; at the first failure give the rest FAILURE_GRACE_S to end by
+    themselves, then stop them. Returns the services that failed (none: all exited 0)."""
     while True:
-        if failed := services.failed():
+        if services.failed():
+            deadline = time.monotonic() + FAILURE_GRACE_S
+            while services.running() and time.monotonic() < deadline:
+                time.sleep(POLL_S)
+            failed = services.failed()
             services.stop()
             return failed
         if not services.running():
@@ -170,9 +211,12 @@ def supervise(services: Services, show: Callable[[int], None]) -> list[str]:
         time.sleep(POLL_S)
 
 
-def failure_report(services: Services, failed: list[str]) -> str:
-    return "\n".join(f"  {name} exited with {services.procs[name].returncode}:\n{services.tail(name)}"
-                     for name in failed)
+def failure_report(services: Where, failed: list[str]) -> str:
+    return "\n".join(f"  {name} {ended(services.returncode(name))}:\n{services.tail(name)}" for name in failed)
+
+
+def ended(code: int | None) -> str:
+    return "was lost" if code is None else f"exited with {code}"
 
 
 @contextmanager
@@ -224,17 +268,34 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
         if key_file is None:
             key_file = Path(scratch) / "run.key"
             write_key(key_file)
-        services = Services(commands(spec, run_id, mcap, endpoint, peer_timeout, key_file, live, rt_priority),
-                            Path(scratch))
-        with signals_as_interrupt() as caught:
-            try:
-                with progress_bar(progress, run_id, scenario.steps) as show:
-                    failed = supervise(services, show)
-            except KeyboardInterrupt:
-                failed = []
-            finally:
+        argv = commands(spec, run_id, mcap, endpoint, peer_timeout, key_file, live, rt_priority)
+        services, failed, caught = supervised(lambda: Services(argv, Path(scratch)), run_id, scenario.steps, progress)
+        report = failure_report(services, failed) if services else ""
+        codes = {name: services.returncode(name) for name in failed}
+    return {**outcome(mcap, report, codes, caught), "rss_mb": services.rss_mb if services else {}}
+
+
+def supervised(start: Callable[[], Where], run_id: str, steps: int,
+               progress: bool) -> tuple[Where | None, list[str], list[int]]:
+    """Start the services, show the bar, wait for them (stopping the rest at the first failure), and
+    stop them all when done or when SIGTERM or Ctrl-C comes. Returns them (None if stopped before
+    they all started), those that failed, and the signal that stopped the run, if one did."""
+    services, failed = None, []
+    with signals_as_interrupt() as caught:
+        try:
+            services = start()
+            with progress_bar(progress, run_id, steps) as show:
+                failed = supervise(services, show)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            if services is not None:
                 services.stop()
-        report = failure_report(services, failed)
+    return services, failed, caught
+
+
+def outcome(mcap: Path, report: str, failed: dict[str, int | None], caught: list[int]) -> dict:
+    """The run's metrics and outcome from its log, with what failed and the signal that stopped it."""
     if not mcap.is_file():
         raise LaunchError(f"the distributed run failed before its recorder wrote a log:\n{report}")
     try:
@@ -243,11 +304,11 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
         raise LaunchError(f"the distributed run left no readable log ({err}):\n{report}") from None
     for line in [log.warning] * bool(log.warning) + log.problems:
         Console(stderr=True).print(f"[yellow]warning:[/yellow] {escape(line)}", highlight=False, soft_wrap=True)
-    result = {**evaluate(log.trace, complete=log.complete), "mcap": str(mcap), "rss_mb": services.rss_mb}
+    result = {**evaluate(log.trace, complete=log.complete), "mcap": str(mcap)}
     if log.problems:
         result["problems"] = log.problems
     if failed:
-        result["failed"] = {name: services.procs[name].returncode for name in failed}
+        result["failed"] = failed
         result["failure"] = report
     if caught:
         result["signal"] = caught[0]

@@ -291,6 +291,9 @@ def arm(
     fail(f"{run_id}: " + ("; ".join(reasons) or f"no plant of this run answered within {timeout:g} s"), code=1)
 
 
+CAPABILITY_WORDS = {"lockstep": "lockstep", "velocity": "velocity", "truth": "truth", "clock": "own-clock"}
+
+
 @app.command()
 def drives(as_json: Annotated[bool, typer.Option("--json", help="print a JSON list")] = False) -> None:
     """List the drives a plant can run (the `ctm.drives` entry points) and what each can do."""
@@ -302,10 +305,11 @@ def drives(as_json: Annotated[bool, typer.Option("--json", help="print a JSON li
     if as_json:
         print(json.dumps(rows))
         return
-    table = Table("name", "lockstep", "velocity", "truth", "own clock", "latency", "what")
+    table = Table("name", "can", "latency", "what")
     for row in rows:
-        marks = [("yes" if row[key] else "no") if key in row else "?" for key in ("lockstep", "velocity", "truth", "clock")]
-        table.add_row(row["name"], *marks, str(row.get("latency", "?")), row.get("description") or row.get("error", ""))
+        can = [CAPABILITY_WORDS[key] for key in CAPABILITY_WORDS if row.get(key)] or ["-"]
+        table.add_row(row["name"], " ".join(can) if "error" not in row else "?", str(row.get("latency", "?")),
+                      row.get("description") or row.get("error", ""))
     console.print(table)
 
 

@@ -131,6 +131,7 @@ class Node:
         self.stopping = False
         self._held: deque[Received] = deque()
         self._handlers: dict[str, Callable[[zenoh.Query], None]] = {}
+        self._answering: list[threading.Thread] = []
         self._declared = [session.liveliness().declare_subscriber(tokens_of_run(run), self._on_token, history=True)]
         self._events = self.publisher("event")
         if scenario is not None:
@@ -169,7 +170,15 @@ class Node:
                 with query:
                     query.reply(query.key_expr, payload)
 
-        threading.Thread(target=answer, daemon=True, name=f"answers {key_expr}").start()
+        thread = threading.Thread(target=answer, daemon=True, name=f"answers {key_expr}")
+        thread.start()
+        self._answering.append(thread)
+
+    def join_answering(self, timeout: float = 2.0) -> None:
+        """Wait for the answering threads, once the session is closed: one still leaving Zenoh's
+        recv while the interpreter finalises is killed inside Rust, which aborts the process."""
+        for thread in self._answering:
+            thread.join(timeout)
 
     def publisher(self, kind: str) -> Signed:
         return Signed(self.session.declare_publisher(self.keys[kind], **publisher_options(kind, self.mode)), self.key)
@@ -318,11 +327,16 @@ def open_node(service: str, run: str, mode: str, config: zenoh.Config, key: byte
               scenario: Scenario | None = None) -> Iterator[Node]:
     """A Node whose session is closed on the way out, with SIGTERM/SIGINT turned into `Stopped`."""
     gc.freeze()  # what the service built so far lives all run long: keep it out of the collector's sweeps
-    with zenoh.open(config) as session:
-        node = Node(session, service, run, mode, key, scenario)
+    node: Node | None = None
+    try:
+        with zenoh.open(config) as session:
+            node = Node(session, service, run, mode, key, scenario)
 
-        def stop(_signum: int, _frame: object) -> None:
-            node.stopping = True
+            def stop(_signum: int, _frame: object) -> None:
+                node.stopping = True
 
-        with on_stop_signals(stop):
-            yield node
+            with on_stop_signals(stop):
+                yield node
+    finally:
+        if node is not None:
+            node.join_answering()

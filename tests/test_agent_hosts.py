@@ -97,14 +97,16 @@ def test_a_placed_realtime_run_across_hosts_counts_its_misses_and_brings_its_log
                          capture_output=True, text=True, timeout=300)
     result = json.loads(run.stdout)
     # Both cores are shared by four hosts' agents, the router, the loop and the recorder (and in CI
-    # by whatever else runs): the run may be degraded by its misses, never fail.
-    assert run.returncode == (0 if result["outcome"] == "ok" else 3) and result["outcome"] in ("ok", "degraded"), \
-        run.stderr
+    # by whatever else runs): 20 misses in a row may trip the watchdog. What must hold is that the
+    # run goes to its end, says how it went (its exit code and outcome agree with its log) and
+    # brings the whole log back.
+    assert run.returncode == (0 if result["outcome"] == "ok" else 3) and result["outcome"] != "aborted", run.stderr
     assert result["placement"] == {"plant": "drive", "controller": "ctl", "recorder": "hub"}
     log = read_log(Path(result["mcap"]))
     end = next(e for e in log.events if e["kind"] == "end")
     assert Path(result["mcap"]).parent == out and log.complete and end["seq"] == 10_000
     assert result["deadline_misses"] == end["counts"]["missed"]
+    assert (result["outcome"] == "safe-state") == (end["counts"].get("watchdog", 0) > 0)
     print(f"placed realtime paper-panda6: {result['deadline_misses']} of 10000 deadlines missed, round trip "
           f"p50/p99/max {result['rtt_us']['p50']:.0f}/{result['rtt_us']['p99']:.0f}/{result['rtt_us']['max']:.0f} µs")
 

@@ -66,7 +66,7 @@ class Simulator(Drive):
 
 
 class PinocchioSimulator(Simulator):
-    """The scenario's arm integrated by RK4 over Pinocchio's forward dynamics, smoothed Coulomb friction."""
+    """The scenario's arm on Pinocchio's forward dynamics, integrated by ETDRK4, smoothed Coulomb friction."""
 
     engine = "pinocchio"
     description = __doc__

@@ -97,6 +97,7 @@ class ServiceStatus(msgspec.Struct, frozen=True, kw_only=True):
     tick: int = 0
     code: int | None = None
     tail: str = ""
+    rss_mb: float = 0.0  # its peak resident memory so far [MB] (0: the agent cannot tell)
 
 
 class RunStatus(msgspec.Struct, frozen=True, kw_only=True):

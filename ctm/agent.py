@@ -104,8 +104,11 @@ class Job:
 
     def status(self) -> ServiceStatus:
         code = self.code()
+        if code is None:
+            self.process.sample_rss()
         return ServiceStatus(tick=self.process.tick, code=code,
-                             tail="" if code is None else self.process.tail(self.service))
+                             tail="" if code is None else self.process.tail(self.service),
+                             rss_mb=self.process.rss_mb.get(self.service, 0.0))
 
 
 def say(line: str) -> None:

@@ -6,9 +6,10 @@ Every figure stands beside a baseline measured in the same invocation, on the sa
   tick (the gateway and the drive's integration), against the bare library calls of one plant
   tick of the old integrator (16 ABA for Pinocchio, the `mj_step` sub-steps for MuJoCo), over the
   States of a real closed-loop run replayed; and what authenticating a message costs.
-- loop: a realtime run over Zenoh on this machine, its deadline misses and round trips, against a
-  bare zenoh-python ping-pong at the same rate, size and scheduling (ctm.pingpong); and the peak
-  resident memory of each service.
+- loop: a realtime run over Zenoh on this machine (or placed on agents: `--on`, the deployment's
+  loop), its deadline misses and round trips, against a bare zenoh-python ping-pong at the same
+  rate, size and scheduling (ctm.pingpong, on this machine); and the peak resident memory of each
+  service (as its agent measures it, when placed).
 - lockstep: lockstep ticks per second over Zenoh (start-up taken out: a long run minus a short
   one), against its bound: the in-process loop and the back-to-back ping-pong in series.
 
@@ -28,9 +29,12 @@ import typer
 
 from common.scenario import Scenario
 from ctm.scheduling import RT_PRIORITY
+from ctm.serve import ConfigOpt, ConnectOpt, ListenOpt
 
 if TYPE_CHECKING:
     from common.drive import Drive
+
+Runner = Callable[[Scenario, Path], dict]  # a realtime run's result, as ctm.launch.run_distributed gives it
 
 PARTS = ("core", "loop", "lockstep")
 OLD_RK4_ABA_CALLS = 16  # ABA calls per tick of the plant's integrator before issue 12: RK4, 4 sub-steps
@@ -124,8 +128,9 @@ def authentication_cost(rounds: int = 20000) -> dict:
 
 # ---------------------------------------------------------------------------------------------- loop
 
-def loop(scenario: Scenario, out: Path, rt_priority: int = RT_PRIORITY) -> dict:
-    """A realtime run of `scenario` over Zenoh here, beside a bare ping-pong of its State's size."""
+def loop(scenario: Scenario, out: Path, rt_priority: int = RT_PRIORITY, runner: Runner | None = None) -> dict:
+    """A realtime run of `scenario` over Zenoh, here (or by `runner`: placed on agents), beside a
+    bare ping-pong of its State's size on this machine."""
     from common.loop import PlantSide
     from common.messages import CODECS
     from common.setup import robot_of
@@ -136,14 +141,15 @@ def loop(scenario: Scenario, out: Path, rt_priority: int = RT_PRIORITY) -> dict:
     realtime = scenario_in(scenario, "realtime")
     size = len(CODECS["state"].encode(PlantSide(realtime, open_drive(realtime, robot_of(realtime).dof)).observe()))
     baseline = ping(realtime.duration, realtime.clock.rate, size, rt_priority=rt_priority)
-    run = run_distributed(realtime, out, progress=False, rt_priority=rt_priority)
+    run = (runner or (lambda chosen, to: run_distributed(chosen, to, progress=False, rt_priority=rt_priority)))(
+        realtime, out)
     steps = run["closing"]["seq"] if run.get("closing") else run["steps"]
     result = {"scenario": scenario.name, "seconds": realtime.duration, "steps": steps,
               "deadline_misses": run["deadline_misses"], "max_consecutive_misses": run["max_consecutive_misses"],
               "watchdog_trips": run["watchdog_trips"], "rtt_us": run.get("rtt_us"),
               "baseline_rtt_us": baseline["rtt_us"], "sched_fifo": baseline["sched_fifo"],
               "rss_mb": {name: round(mb, 1) for name, mb in run["rss_mb"].items()}, "outcome": run["outcome"],
-              "mcap": run["mcap"]}
+              "mcap": run["mcap"], **({"placement": run["placement"]} if "placement" in run else {})}
     if result["rtt_us"]:
         result["rtt_ratio"] = {q: result["rtt_us"][q] / baseline["rtt_us"][q] for q in ("p50", "p99", "max")}
     share = result["deadline_misses"] / max(1, steps)
@@ -192,15 +198,15 @@ def lockstep(scenario: Scenario, out: Path) -> dict:
 
 
 def bench(scenario: Scenario, parts: tuple[str, ...], rt_priority: int = RT_PRIORITY,
-          report: Callable[[str, dict], None] = lambda part, result: None) -> dict:
-    """The parts asked for, each reported as soon as it is measured."""
+          report: Callable[[str, dict], None] = lambda part, result: None, runner: Runner | None = None) -> dict:
+    """The parts asked for, each reported as soon as it is measured (the loop by `runner`, if given)."""
     results = {}
     with tempfile.TemporaryDirectory(prefix="ctm-bench-") as out:
         for part in parts:
             if part == "core":
                 results[part] = core(scenario)
             elif part == "loop":
-                results[part] = loop(scenario, Path(out), rt_priority)
+                results[part] = loop(scenario, Path(out), rt_priority, runner)
             else:
                 results[part] = lockstep(scenario, Path(out))
             report(part, results[part])
@@ -222,7 +228,9 @@ def rows_of(part: str, result: dict) -> list[tuple[str, str, str, str]]:
                  f"{result['plant_ratio']:.2f}×"),
                 ("authenticate a message [µs]", f"{result['auth_us']['tag_and_check']:.2f}", "", "")]
     if part == "loop":
-        rows = [("deadline misses", f"{result['deadline_misses']} of {result['steps']}", "", ""),
+        rows = [("placed", ", ".join(f"{service} on {agent}" for service, agent in result["placement"].items()),
+                 "this machine", "")] if "placement" in result else []
+        rows += [("deadline misses", f"{result['deadline_misses']} of {result['steps']}", "", ""),
                 ("most misses in a row", str(result["max_consecutive_misses"]), "", "")]
         for q in ("p50", "p99", "max"):
             ratio = f"{result['rtt_ratio'][q]:.2f}×" if "rtt_ratio" in result else ""
@@ -245,22 +253,37 @@ def command(
     rt_priority: Annotated[int, typer.Option("--rt-priority", min=0, max=99,
                                              help="SCHED_FIFO priority of the loop part (0: normal)")] = RT_PRIORITY,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object, a key per part")] = False,
+    on: Annotated[Optional[list[str]], typer.Option(
+        "--on", help="run the loop part on agents (`ctm agents`), as `ctm run --on`: the deployment's loop")] = None,
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    config: ConfigOpt = None,
 ) -> None:
     """Measure this machine for a scenario, each figure beside its baseline from the same run, with
-    a verdict against the scenario's rate. Exits 2 for invalid input."""
+    a verdict against the scenario's rate; with --on, the loop of a deployment: its services on the
+    agents of other machines. Exits 2 for invalid input."""
     import json
 
     from rich.console import Console
     from rich.table import Table
 
+    from common.agents import PlacementError
     from common.scenario import ScenarioError, load_scenario
     from ctm.launch import LaunchError
 
     err, out = Console(stderr=True, soft_wrap=True), Console()
-    parts = tuple(part or PARTS)
-    if unknown := [p for p in parts if p not in PARTS]:
-        err.print(f"[red]error:[/red] --part {unknown[0]}: one of {', '.join(PARTS)}", highlight=False)
+    parts = tuple(part or (("loop",) if on else PARTS))
+
+    def refuse(why: str) -> None:
+        err.print(f"[red]error:[/red] {why}", highlight=False)
         raise typer.Exit(2)
+
+    if unknown := [p for p in parts if p not in PARTS]:
+        refuse(f"--part {unknown[0]}: one of {', '.join(PARTS)}")
+    if on and parts != ("loop",):
+        refuse("--on places the loop part only (core and lockstep measure this machine): give --part loop")
+    if (connect or listen or config) and not on:
+        refuse("--connect, --listen and --config reach the agents of a placed loop: give --on")
     sets = [*(set_ or []), f"duration={seconds:g}", *([f"control.method={method}"] if method else [])]
 
     def show(name: str, result: dict) -> None:
@@ -274,9 +297,21 @@ def command(
 
     try:
         chosen = load_scenario(scenario, sets)
-        results = bench(chosen, parts, rt_priority, show)
-    except (ScenarioError, LaunchError) as error:
-        err.print(f"[red]error:[/red] {error}", highlight=False)
-        raise typer.Exit(2)
+        results = bench(chosen, parts, rt_priority, show, placed_runner(on, connect, listen, config, rt_priority))
+    except (ScenarioError, LaunchError, PlacementError) as error:
+        refuse(str(error))
     if as_json:
         print(json.dumps(results))
+
+
+def placed_runner(on: list[str] | None, connect: list[str] | None, listen: list[str] | None, config: Path | None,
+                  rt_priority: int) -> Runner | None:
+    """The realtime run of the loop part placed as `ctm run --on` places it (None: here)."""
+    if not on:
+        return None
+    from common.agents import parse_on
+    from ctm.cli import zenoh_options
+    from ctm.placement import run_placed
+
+    wanted, zenoh = parse_on(on), zenoh_options(connect, listen, config)
+    return lambda scenario, out: run_placed(scenario, wanted, out, zenoh, progress=False, rt_priority=rt_priority)

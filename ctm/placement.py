@@ -177,9 +177,11 @@ class Placed:
         return f"{where}\n{self.status[name].tail or '    (no output)'}" if name in self.status else where
 
     def sample_rss(self) -> None:
-        """Not measured on other machines: `ctm bench` measures a machine by running there."""
+        """Each agent samples its services' memory as it tells how they are doing (`refresh`)."""
 
-    rss_mb: dict[str, float] = {}
+    @property
+    def rss_mb(self) -> dict[str, float]:
+        return {name: status.rss_mb for name, status in self.status.items() if status.rss_mb}
 
     def tell(self, request: Stop) -> None:
         """Send `request` to every agent of the run at once and wait for their answers. What they say
@@ -266,4 +268,4 @@ def run_placed(scenario: Scenario, wanted: dict[str, str], out_dir: Path, config
         finally:
             placed.close(forget=not kept)
             token.undeclare()
-    return {**outcome(mcap, report, codes, caught), "placement": placed.at}
+    return {**outcome(mcap, report, codes, caught), "placement": placed.at, "rss_mb": placed.rss_mb}

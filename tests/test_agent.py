@@ -125,7 +125,7 @@ def placed_run(endpoint: str, out: Path, on: str, *sets: str, prefix: Sequence[s
 
 def assert_metrics_equal(placed: dict, reference: dict) -> None:
     """Every metric of the reference (per-joint ones to 1e-9), and beyond it only where the log is and where it ran."""
-    assert set(placed) - set(reference) == {"mcap", "placement"}
+    assert set(placed) - set(reference) == {"mcap", "placement", "rss_mb"}
     for key, value in reference.items():
         if isinstance(value, list) and value and isinstance(value[0], float):
             np.testing.assert_allclose(placed[key], value, rtol=0, atol=1e-9, err_msg=key)
@@ -165,6 +165,7 @@ def test_agents_are_listed_and_a_placed_run_equals_the_inprocess_run_with_its_lo
     scenario = load_scenario("paper-2link", ["duration=1", "control.method=PM"])
     assert_metrics_equal(result, evaluate(run_inproc(scenario)))
     assert result["placement"] == {"plant": "a", "controller": "b", "recorder": "c"}
+    assert set(result["rss_mb"]) == {"plant", "controller", "recorder"}  # as each agent measured its service
     log = read_log(Path(result["mcap"]))
     assert Path(result["mcap"]).parent == out and log.complete and log.trace.ticks == scenario.steps
     # Brought back and checked, the log is forgotten where it was written, with all else of the run.
@@ -249,6 +250,21 @@ def test_an_agent_refuses_malformed_or_unfit_requests_saying_why_and_lives_on(ne
         (reply,) = session.get(stop, payload=encode(Stop(run="by-hand", forget=True)), timeout=30)
         assert reply.ok is not None  # stopping what is not there is no error
     assert not serving(root)
+
+
+def test_ctm_bench_on_agents_measures_the_deployments_loop_and_each_services_memory_there(network) -> None:
+    endpoint, _ = network
+    run = subprocess.run([*CTM, "bench", "--scenario", "paper-2link", "--seconds", "1", "--json", "--on",
+                          "plant=a,controller=b,recorder=c", "--connect", endpoint], capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 0, run.stderr
+    loop = json.loads(run.stdout)["loop"]
+    assert loop["placement"] == {"plant": "a", "controller": "b", "recorder": "c"}
+    # The figures are the machine's (two cores, shared): what must hold is that the placed loop ran to
+    # its end, counted what it missed, and came with its baseline and each service's memory.
+    assert loop["steps"] == 1000 and loop["outcome"] != "aborted" and 0 <= loop["deadline_misses"] <= 1000
+    assert set(loop["rss_mb"]) == {"plant", "controller", "recorder"} and all(mb > 10 for mb in loop["rss_mb"].values())
+    assert loop["rtt_us"]["p50"] > 0 and loop["baseline_rtt_us"]["p50"] > 0 and "misses" in loop["verdict"]
 
 
 def test_a_second_realtime_loop_is_refused_where_the_cores_cannot_hold_it(network, tmp_path: Path) -> None:

@@ -358,16 +358,20 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state_and_the_controlle
 
     assert np.mean([follows_the_controller(s) for s in while_safe]) < 0.1  # the check tells the two apart
     assert all(follows_the_controller(s) for s in after)
-    # Every State while held said so, and the controller, told, did not wind up its integrator:
-    # in the second after the re-arm it tracks within twice its largest error before the stop
-    # (1.39 rad against 0.077 when it integrated through the hold), with no torque step beyond
-    # the rate limit.
+    # Every State while held said so, and the controller, told, froze its robust integrator: u_ψ
+    # is constant through the hold (integrated through it, u_ψ wound up and joint 2 jerked to
+    # 1.39 rad 160 ms after the re-arm, against 0.077 rad before). In the second after the re-arm
+    # it tracks within twice its largest error before the stop on an idle machine (0.076 against
+    # 0.10 rad); with both cores hogged, the late Torques held by contract took it to 0.22 once:
+    # the bound is one that load has not passed and that wind-up cannot meet. No torque steps
+    # beyond the rate limit.
     held = (trace.seq > tripped) & (trace.seq < rearmed)
     assert trace.safe[held].all() and not trace.safe[trace.seq >= rearmed].any()
+    assert held.sum() > 0 and np.ptp(trace.u_psi[held], axis=0).max() == 0.0
     error = np.abs(trace.q_d - trace.q)
     second_after = (trace.seq > rearmed) & (trace.seq <= rearmed + 1000)
     worst_after, worst_before = error[second_after].max(), error[trace.seq < stopped_at].max()
-    assert worst_after <= 2 * worst_before, (worst_after, worst_before)
+    assert worst_after <= 4 * worst_before, (worst_after, worst_before)
     steps = np.abs(np.diff(trace.tau_applied[trace.seq >= rearmed], axis=0))
     assert steps.max() <= scenario.gateway.torque_rate_limit * scenario.period + 1e-9, steps.max()
     # As root, the loop's two ends ran under SCHED_FIFO; the recorder, niced, at normal priority.

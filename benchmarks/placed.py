@@ -17,7 +17,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from contextlib import ExitStack
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the hosts are the tests'
@@ -26,8 +25,8 @@ from common.metrics import evaluate  # noqa: E402
 from common.scenario import load_scenario, to_json  # noqa: E402
 from ctm.log import read_log  # noqa: E402
 from ctm.runkey import write_key  # noqa: E402
-from test_agent import CTM, DEPLOY, placed_run, start, terminate, wait_for_agents  # noqa: E402
-from test_agent_hosts import LEAVES, PORT, Star, star  # noqa: E402
+from test_agent import DEPLOY, placed_run  # noqa: E402
+from test_agent_hosts import Star, agents_on_hosts  # noqa: E402
 
 PLACEMENT = {"plant": "drive", "controller": "ctl", "recorder": "hub"}
 
@@ -66,16 +65,8 @@ def main() -> None:
     parser.add_argument("--scenario", default="paper-panda6")
     args = parser.parse_args()
     sets = [f"duration={args.seconds:g}", "clock.mode=realtime"]
-    with tempfile.TemporaryDirectory() as scratch, star(list(LEAVES)) as net, ExitStack() as stack:
+    with tempfile.TemporaryDirectory() as scratch, agents_on_hosts(Path(scratch)) as net:
         root = Path(scratch)
-        router = start([*net.prefix("hub"), sys.executable, str(DEPLOY / "router.py"), "--listen",
-                        f"tcp/0.0.0.0:{PORT}"], root / "router.log")
-        agents = [start([*net.prefix(name), *CTM, "agent", "--name", name, *extra, "--config",
-                         str(DEPLOY / "agent.json5"), "--connect", net.endpoint(name), "--dir", str(root / name)],
-                        root / f"{name}.log") for name, extra in {"hub": [], **LEAVES}.items()]
-        stack.callback(terminate, [router])
-        stack.callback(terminate, agents)
-        wait_for_agents(net.endpoint("desk"), ["hub", *LEAVES], net.prefix("desk"))
         spec = root / "scenario.json"
         spec.write_bytes(to_json(load_scenario(args.scenario, sets)))
         for round_ in range(args.rounds):

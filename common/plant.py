@@ -32,6 +32,22 @@ MAX_HALVINGS = 6  # at most 64 steps where one was asked for
 # at z/2, then φ₀ … φ₄ at z, z = −hλ.
 _PHI_K = np.array([[1.0], [2.0], [1.0], [2.0], [3.0], [4.0], [5.0]])
 _PHI_AT = np.array([[0.5], [0.5], [1.0], [1.0], [1.0], [1.0], [1.0]])
+_FAR = 1e3  # below −_FAR hyp1f1 slows down (5 s at −1e12, which a stiff friction reaches); the recurrence is exact there
+
+
+def phi_rows(x: np.ndarray) -> np.ndarray:
+    """₁F₁(1; k+1; x) = k!·φ_k(x) of the rows of `_PHI_K` at x ≤ 0 (the rows of `x`): scipy's hyp1f1,
+    and beyond −_FAR the recurrence (k+1)!·φ_{k+1} = (k!·φ_k − 1)·(k+1)/x from φ₀ = eˣ, where it
+    cancels nothing."""
+    rows = hyp1f1(1.0, _PHI_K, np.maximum(x, -_FAR))  # NaN stays NaN
+    far = x < -_FAR
+    if not far.any():
+        return rows
+    x = np.where(far, x, -1.0)
+    recurred = np.exp(x) * np.ones_like(_PHI_K)
+    for k in range(1, int(_PHI_K.max())):
+        recurred = np.where(_PHI_K > k, (recurred - 1.0) * (k / x), recurred)
+    return np.where(far, recurred, rows)
 # ETDRK4's coefficients from those rows (the 1/k! folded in), each times h^power. The stages'
 # φ₀(z/2) and (h/2)φ₁(z/2); then the weights of w₀, n(y₀), n(a) + n(b), n(c) in the step's r:
 # hφ₁, h²(φ₂ − 3φ₃ + 4φ₄), 2h²(φ₃ − 2φ₄), h²(4φ₄ − φ₃); in its w: φ₀, h(φ₁ − 3φ₂ + 4φ₃),
@@ -124,7 +140,7 @@ class RigidBodyPlant:
             return v, inverse @ accel + lam * w
 
         scaled, at = self._scaled if h == self._h else _scaled(h)
-        coefficients = scaled @ hyp1f1(1.0, _PHI_K, at * lam)
+        coefficients = scaled @ phi_rows(at * lam)
         half_decay, gain = coefficients[0], coefficients[1]
         # Cox & Matthews' stages a, b (both at h/2) and c (at h); their q by RK4's weights (they only
         # feed ABA), the step's q by the exact ones.

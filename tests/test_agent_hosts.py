@@ -71,11 +71,11 @@ def star(names: Sequence[str]) -> Iterator[Star]:
             subprocess.run(["ip", "netns", "del", host.netns], capture_output=True)
 
 
-@pytest.fixture(scope="module")
-def hosts(tmp_path_factory) -> Iterator[tuple[Star, Path]]:
+@contextmanager
+def agents_on_hosts(root: Path) -> Iterator[Star]:
     """The router and an agent on the router host ("hub"), on the drive host ("drive", labelled
-    drive=true), on the controller host ("ctl") and on the operator's ("desk"), once listed."""
-    root = tmp_path_factory.mktemp("hosts")
+    drive=true), on the controller host ("ctl") and on the operator's ("desk"), once listed; their
+    logs and runs under `root`."""
     with star(list(LEAVES)) as net, ExitStack() as stack:
         router = start([*net.prefix("hub"), sys.executable, str(DEPLOY / "router.py"), "--listen",
                         f"tcp/0.0.0.0:{PORT}"], root / "router.log")
@@ -85,6 +85,13 @@ def hosts(tmp_path_factory) -> Iterator[tuple[Star, Path]]:
         stack.callback(terminate, [router])
         stack.callback(terminate, agents)
         wait_for_agents(net.endpoint("desk"), ["hub", *LEAVES], net.prefix("desk"))
+        yield net
+
+
+@pytest.fixture(scope="module")
+def hosts(tmp_path_factory) -> Iterator[tuple[Star, Path]]:
+    root = tmp_path_factory.mktemp("hosts")
+    with agents_on_hosts(root) as net:
         yield net, root
     assert not serving(root)
 

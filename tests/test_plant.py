@@ -106,6 +106,20 @@ def test_free_swing_conserves_energy_without_friction():
     assert abs(energy() - e0) < 1e-11 * max(1.0, abs(e0))  # 1.4e-13 here; explicit Euler drifts by 8e-3
 
 
+def test_phi_rows_are_hyp1f1s_and_stay_cheap_however_stiff_the_friction():
+    from scipy.special import hyp1f1
+
+    x = -np.logspace(-9, 6, 200) * np.ones((7, 1))
+    want = hyp1f1(1.0, plant_module._PHI_K, x)
+    np.testing.assert_allclose(plant_module.phi_rows(x), want, rtol=1e-14, atol=0.0)
+    # A viscous friction of 1e15 N·m·s/rad puts x = −hλ beyond −1e13, where hyp1f1 takes seconds per call:
+    # the plant's tick must stay a tick (a stiff friction is a valid scenario, not a hang).
+    robot = load_robot("two-link")
+    stiff = RigidBodyPlant(robot, Friction(np.full(2, 1e15), np.zeros(2)), np.array([0.3, -0.2]), np.ones(2), PERIOD)
+    stiff.advance(np.zeros(2))
+    assert np.all(np.isfinite(stiff.q)) and np.all(np.abs(stiff.dq) < 1e-6)  # stopped dead within the tick
+
+
 def test_friction_opposes_motion():
     f = Friction(np.array([0.5]), np.array([1.0]), 0.01)
     assert f.torque(np.array([1.0]))[0] == pytest.approx(-1.5)

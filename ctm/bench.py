@@ -131,16 +131,11 @@ def authentication_cost(rounds: int = 20000) -> dict:
 def loop(scenario: Scenario, out: Path, rt_priority: int = RT_PRIORITY, runner: Runner | None = None) -> dict:
     """A realtime run of `scenario` over Zenoh, here (or by `runner`: placed on agents), beside a
     bare ping-pong of its State's size on this machine."""
-    from common.loop import PlantSide
-    from common.messages import CODECS
-    from common.setup import robot_of
     from ctm.launch import run_distributed
     from ctm.pingpong import ping
-    from services.gateway.drives import open_drive
 
     realtime = scenario_in(scenario, "realtime")
-    size = len(CODECS["state"].encode(PlantSide(realtime, open_drive(realtime, robot_of(realtime).dof)).observe()))
-    baseline = ping(realtime.duration, realtime.clock.rate, size, rt_priority=rt_priority)
+    baseline = ping(realtime.duration, realtime.clock.rate, state_size(realtime), rt_priority=rt_priority)
     run = (runner or (lambda chosen, to: run_distributed(chosen, to, progress=False, rt_priority=rt_priority)))(
         realtime, out)
     steps = run["closing"]["seq"] if run.get("closing") else run["steps"]
@@ -158,6 +153,19 @@ def loop(scenario: Scenario, out: Path, rt_priority: int = RT_PRIORITY, runner: 
                          + ("fit for realtime" if share <= 0.001 and not result["watchdog_trips"] else
                             "marginal" if share <= 0.01 and not result["watchdog_trips"] else "NOT fit"))
     return result
+
+
+def state_size(scenario: Scenario) -> int:
+    """The bytes of a State of the scenario's arm in a run (without velocities, as a method that
+    estimates them gets it), without opening its drive: a placed drive may exist only on its own machine, and a real one opened here
+    would take its bus from the plant."""
+    from common.messages import CODECS, State
+    from common.setup import robot_of
+
+    joints = [0.1] * robot_of(scenario).dof
+    return len(CODECS["state"].encode(State(seq=scenario.steps, t=scenario.duration, q=joints, safe=False,
+                                            applied=joints, applied_seq=scenario.steps, applied_as="command",
+                                            misses=0, rtt_us=500.0)))
 
 
 def scenario_in(scenario: Scenario, mode: str) -> Scenario:

@@ -61,6 +61,7 @@ ALIVE = "alive"  # inbox tag of a liveliness change, beside the message kinds
 QUERY = "query"  # inbox tag of a query to one of the node's queryables: (QUERY, query, its key expression)
 POLL_S = 0.2  # how often a blocked loop looks at the stop flag
 SCENARIO_TIMEOUT_S = 5.0  # how long to wait for a peer to say which scenario it runs
+MISMATCH_LINGER_S = 2.0  # how long a service that refused a peer's scenario still answers what its own is
 LINK_SETTLE_S = 0.05  # how long a node that saw a peer go looks whether its links went too
 
 
@@ -336,7 +337,12 @@ def open_node(service: str, run: str, mode: str, config: zenoh.Config, key: byte
                 node.stopping = True
 
             with on_stop_signals(stop):
-                yield node
+                try:
+                    yield node
+                except ScenarioMismatch:
+                    # The peers saw the same mismatch and ask which fields differ: answer them before going.
+                    time.sleep(MISMATCH_LINGER_S)
+                    raise
     finally:
         if node is not None:
             node.join_answering()

@@ -87,7 +87,10 @@ def test_builtin_campaigns_load_and_the_disturbance_sweep_has_40_runs_or_more() 
 
 
 def test_interrupted_campaign_resumes_skipping_complete_runs_and_records_failures(tmp_path: Path) -> None:
-    spec, out = write(tmp_path, SMALL), tmp_path / "out"
+    # Runs of 2 s (~0.4 s each in process): between the 2nd and the 6th there is time to interrupt
+    # even when both cores are busy and this test's polling waits for one (with 0.3 s, all six
+    # were done before it looked again).
+    spec, out = write(tmp_path, SMALL.replace("duration = 0.3", "duration = 2.0")), tmp_path / "out"
     command = [sys.executable, "-m", "ctm.cli", "campaign", str(spec), "--inproc", "--workers", "1", "--out", str(out)]
     # Killed as a whole (process group, SIGKILL): no chance to tidy up, as after a crash.
     first = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -42,6 +42,10 @@ POLL_S = 0.1
 # A service that fails takes the others down within a second or so (they see it go), and a plant
 # whose drive faults leaves only after the recorder: stopped at once, they would not say why.
 FAILURE_GRACE_S = 2.0
+# How long a service has to end after SIGTERM before SIGKILL: the recorder writes what it has
+# received but not yet written (lockstep lets it fall behind by seconds) before it finalises the log.
+STOP_GRACE_S = {"recorder": 30.0}
+STOP_GRACE_DEFAULT_S = 5.0
 SHOW_AFTER_S = 1.0
 TAIL_LINES = 15
 
@@ -166,9 +170,10 @@ class Services:
         for proc in self.procs.values():
             if proc.poll() is None:
                 proc.terminate()
-        for proc in self.procs.values():
+        signalled = time.monotonic()
+        for name, proc in self.procs.items():
             try:
-                proc.wait(timeout=5)
+                proc.wait(timeout=max(0.0, signalled + STOP_GRACE_S.get(name, STOP_GRACE_DEFAULT_S) - time.monotonic()))
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()

@@ -114,6 +114,14 @@ def values(rows: list[dict], out: Path) -> list[dict]:
             for row in rows]
 
 
+def assert_same_values(rows: list[dict], out: Path, reference: list[dict], reference_out: Path) -> None:
+    """The rows equal the reference's but for timing; else which run and column differ, both ways."""
+    got, want = values(rows, out), values(reference, reference_out)
+    differing = [(w.get("run_id"), key, g.get(key), w.get(key)) for g, w in zip(got, want)
+                 for key in sorted(set(g) | set(w)) if g.get(key) != w.get(key)]
+    assert len(got) == len(want) and not differing, f"(run, column, here, reference): {differing}"
+
+
 @pytest.fixture(scope="module")
 def local_four(tmp_path_factory) -> tuple[Path, Path]:
     """The 4-run campaign as `ctm campaign` runs it on this machine: the reference."""
@@ -135,7 +143,7 @@ def test_a_campaign_on_a_scheduler_and_two_workers_gives_the_local_results(tmp_p
     assert f"Dask scheduler {address}" in result.stderr and "2 workers, 2 runs at a time" in result.stderr
     assert "run in threads" not in result.stderr
     assert "4 written by the workers (shared path), 0 sent back" in result.stderr
-    assert values(rows, out) == values(read_csv(local / "results.csv"), local)
+    assert_same_values(rows, out, read_csv(local / "results.csv"), local)
     assert [r["status"] for r in rows] == ["done"] * 4 and all(complete(Path(r["mcap"])) for r in rows)
     assert sorted(p.name for p in (out / "runs").glob("*.mcap")) == sorted(f"{r['run_id']}.mcap" for r in rows)
     assert "| OB | 2 |" in (out / "summary.md").read_text()
@@ -278,5 +286,5 @@ def test_a_campaign_over_two_worker_hosts_brings_every_mcap_back(tmp_path: Path)
     assert "0 written by the workers (shared path), 2 sent back and checked" in result.stderr
     assert "run in threads, not processes (daemonic workers" in result.stderr  # as Dask starts them
     rows = read_csv(out / "results.csv")
-    assert values(rows, out) == values(read_csv(tmp_path / "local" / "results.csv"), tmp_path / "local")
+    assert_same_values(rows, out, read_csv(tmp_path / "local" / "results.csv"), tmp_path / "local")
     assert all(complete(Path(r["mcap"])) for r in rows)

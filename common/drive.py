@@ -16,6 +16,7 @@ is set by the constructor. The simulators are drives too (`services/plant_sim`).
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
 import numpy as np
@@ -43,7 +44,7 @@ class DriveFault(RuntimeError):
     """A drive method raised during a run: the runtime stops the run and names the drive and method."""
 
 
-class Drive:
+class Drive(ABC):
     """Base class of drives: subclass it, or write a class with the same members.
 
     Required: `read`, `write`, `hold`, and the instance attributes `joints` and `torque_limit`.
@@ -65,22 +66,22 @@ class Drive:
     def enable(self) -> None:
         """Make the drive ready to take torques: before tick 0, and when re-armed after the safe state."""
 
+    @abstractmethod
     def read(self) -> Reading:
         """The positions (and velocities) of the current tick."""
-        raise NotImplementedError
 
+    @abstractmethod
     def write(self, tau: np.ndarray) -> None:
         """Apply `tau` [N·m] over the coming tick (already checked and clamped by the gateway)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def hold(self) -> np.ndarray | None:
         """Be in the drive's own safe state (hold or brake) over the coming tick; called every tick
         while the gateway is safe. Returns the torque that applies, or None if the drive cannot say."""
-        raise NotImplementedError
 
     def ground_truth(self) -> GroundTruth:
         """Simulators only (`has_truth`): the true state of the current tick."""
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} has no ground truth (has_truth is False)")
 
     def close(self) -> None:
         """Release the hardware; called once at the end of the run, after an error too."""

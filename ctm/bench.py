@@ -275,6 +275,8 @@ def command(
     from rich.console import Console
     from rich.table import Table
 
+    from zenoh import ZError
+
     from common.agents import PlacementError
     from common.scenario import ScenarioError, load_scenario
     from ctm.launch import LaunchError
@@ -308,6 +310,8 @@ def command(
         results = bench(chosen, parts, rt_priority, show, placed_runner(on, connect, listen, config, rt_priority))
     except (ScenarioError, LaunchError, PlacementError) as error:
         refuse(str(error))
+    except ZError as error:
+        refuse(f"Zenoh config: {error}")
     if as_json:
         print(json.dumps(results))
 
@@ -318,8 +322,8 @@ def placed_runner(on: list[str] | None, connect: list[str] | None, listen: list[
     if not on:
         return None
     from common.agents import parse_on
-    from ctm.cli import zenoh_options
     from ctm.placement import run_placed
+    from ctm.transport import zenoh_config
 
-    wanted, zenoh = parse_on(on), zenoh_options(connect, listen, config)
+    wanted, zenoh = parse_on(on), zenoh_config(connect or (), listen or (), config)
     return lambda scenario, out: run_placed(scenario, wanted, out, zenoh, progress=False, rt_priority=rt_priority)

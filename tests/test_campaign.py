@@ -50,6 +50,20 @@ def complete(path: Path) -> bool:
         return False
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def finished(path: Path) -> bool:
+    """Whether an MCAP has been finished (it ends with the magic): cheap enough to poll, where
+    reading every log back took seconds a round under load and let the campaign run out."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(-len(MCAP_MAGIC), 2)
+            return f.read() == MCAP_MAGIC
+    except OSError:  # shorter than the magic, or gone
+        return False
+
+
 def test_grid_times_seeds_makes_one_run_each_with_the_overrides_applied(tmp_path: Path) -> None:
     campaign = load_campaign(str(write(tmp_path, SMALL)))
     assert len(campaign.runs) == 2 * 2 * 2 and len({r.run_id for r in campaign.runs}) == 8
@@ -87,15 +101,14 @@ def test_builtin_campaigns_load_and_the_disturbance_sweep_has_40_runs_or_more() 
 
 
 def test_interrupted_campaign_resumes_skipping_complete_runs_and_records_failures(tmp_path: Path) -> None:
-    # Runs of 2 s (~0.4 s each in process): between the 2nd and the 6th there is time to interrupt
-    # even when both cores are busy and this test's polling waits for one (with 0.3 s, all six
-    # were done before it looked again).
+    # Runs of 2 s (~0.4 s each in process), and a poll that only looks at the files' ends: between
+    # the 2nd and the 6th there is time to interrupt even when both cores are busy.
     spec, out = write(tmp_path, SMALL.replace("duration = 0.3", "duration = 2.0")), tmp_path / "out"
     command = [sys.executable, "-m", "ctm.cli", "campaign", str(spec), "--inproc", "--workers", "1", "--out", str(out)]
     # Killed as a whole (process group, SIGKILL): no chance to tidy up, as after a crash.
     first = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 60
-    while sum(complete(p) for p in (out / "runs").glob("*.mcap")) < 2 and time.monotonic() < deadline:
+    while sum(finished(p) for p in (out / "runs").glob("*.mcap")) < 2 and time.monotonic() < deadline:
         assert first.poll() is None, "the campaign finished before it could be interrupted"
         time.sleep(0.05)
     os.killpg(first.pid, signal.SIGKILL)

@@ -23,8 +23,8 @@ import dask
 from distributed import LocalCluster
 from rich.console import Console
 
-from ctm.campaign import Local, Outcome, Where, default_workers, execute_all, load_campaign
-from ctm.cluster import RESOURCE, Cluster
+from ctm.apps.campaign import Local, Outcome, Where, default_workers, execute_all, load_campaign
+from ctm.apps.cluster import RESOURCE, Cluster
 
 
 def campaign_file(folder: Path, runs: int, seconds: float) -> Path:

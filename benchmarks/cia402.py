@@ -23,7 +23,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from services.cia402.drive import Cia402Drive
+from ctm.services.cia402.drive import Cia402Drive
 
 # The plant process imports this module for TimedCia402: what only the benchmark needs (the
 # launcher, the emulator, rich) is imported where it is used.
@@ -108,8 +108,8 @@ def percentiles(samples_ns: list[int]) -> dict[str, float]:
 
 
 def run(drive: str, sets: list[str], out: Path) -> dict:
-    from common.scenario import load_scenario
-    from ctm.launch import run_distributed
+    from ctm.common.scenario import load_scenario
+    from ctm.apps.launch import run_distributed
 
     result = run_distributed(load_scenario("paper-2link", ["clock.mode=realtime", f"plant.drive={drive}", *sets]),
                              out, progress=False)
@@ -119,7 +119,7 @@ def run(drive: str, sets: list[str], out: Path) -> dict:
 
 def measure(rate: float, seconds: float, out: Path) -> dict:
     """The baseline and the CiA 402 run at `rate`, one after the other."""
-    from services.cia402.emulator import Process
+    from ctm.services.cia402.emulator import Process
 
     sets = [f"clock.rate={rate:g}", f"duration={seconds:g}"]
     baseline = run("pinocchio", sets, out)

@@ -21,10 +21,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the hosts are the tests'
 
-from common.metrics import evaluate  # noqa: E402
-from common.scenario import load_scenario, to_json  # noqa: E402
-from ctm.log import read_log  # noqa: E402
-from ctm.runkey import write_key  # noqa: E402
+from ctm.common.metrics import evaluate  # noqa: E402
+from ctm.common.scenario import load_scenario, to_json  # noqa: E402
+from ctm.runtime.log import read_log  # noqa: E402
+from ctm.runtime.runkey import write_key  # noqa: E402
 from test_agent import DEPLOY, placed_run  # noqa: E402
 from test_agent_hosts import Star, agents_on_hosts  # noqa: E402
 
@@ -43,7 +43,7 @@ def by_hand(net: Star, root: Path, spec: Path, run: str) -> dict:
     write_key(key)
     shared = [str(spec), "--run", run, "--peer-timeout", "60", "--key-file", str(key), "--config",
               str(DEPLOY / "agent.json5")]
-    procs = [subprocess.Popen([*net.prefix(host), sys.executable, "-m", "ctm.serve", service, *shared, "--connect",
+    procs = [subprocess.Popen([*net.prefix(host), sys.executable, "-m", "ctm.services.serve", service, *shared, "--connect",
                                net.endpoint(host), *(["--out", str(mcap)] if service == "recorder" else [])],
                               stderr=subprocess.DEVNULL) for service, host in PLACEMENT.items()]
     for proc in procs:

@@ -23,10 +23,10 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from common.scenario import load_scenario
-from ctm.launch import run_distributed
-from ctm.scheduling import RT_PRIORITY
-from ctm.pingpong import ping
+from ctm.common.scenario import load_scenario
+from ctm.apps.launch import run_distributed
+from ctm.runtime.scheduling import RT_PRIORITY
+from ctm.apps.pingpong import ping
 
 CLOSED_LOOP_ROUNDS = 5000
 

@@ -14,9 +14,9 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from common.scenario import ScenarioError, builtin_names, load_scenario
-from ctm.serve import ConfigOpt, ConnectOpt, ListenOpt, serve
-from services.cia402.command import emulate as emulate_cia402
+from ctm.common.scenario import ScenarioError, builtin_names, load_scenario
+from ctm.services.serve import ConfigOpt, ConnectOpt, ListenOpt, serve
+from ctm.services.cia402.command import emulate as emulate_cia402
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
 console = Console()
@@ -84,8 +84,8 @@ def gains(
     Exits 0 when every check passes, 1 when any fails, 2 for invalid input (a bandwidth ≤ 0, say)."""
     import numpy as np
 
-    from common.methods import Gains, make_estimate
-    from common.stability import check
+    from ctm.common.methods import Gains, make_estimate
+    from ctm.common.stability import check
 
     for name, value in (("--wc", wc), ("--wo", wo), ("--lpsi", lpsi), ("--rate", rate), ("--inertia-scale", inertia_scale)):
         if not (math.isfinite(value) and value > 0):
@@ -149,10 +149,10 @@ def run(
 
     With --on (or a [deploy] table) the agents of other machines start the services, and the log
     comes back into --out here; --connect/--listen/--config are this command's Zenoh to reach them."""
-    from common.agents import PlacementError, deployment, parse_on
-    from common.metrics import evaluate
-    from ctm.inproc import run_inproc
-    from ctm.launch import LaunchError, OutputError, run_distributed
+    from ctm.common.agents import PlacementError, deployment, parse_on
+    from ctm.common.metrics import evaluate
+    from ctm.apps.inproc import run_inproc
+    from ctm.apps.launch import LaunchError, OutputError, run_distributed
 
     if inproc and live is not None:
         fail("--live shows a distributed run; drop --inproc")
@@ -188,7 +188,7 @@ def zenoh_options(connect: list[str] | None, listen: list[str] | None, config: P
     """The Zenoh config of --connect, --listen and --config (or $ZENOH_CONFIG), or a clean exit naming the problem."""
     import zenoh
 
-    from ctm.transport import zenoh_config
+    from ctm.runtime.transport import zenoh_config
 
     try:
         return zenoh_config(connect or (), listen or (), config)
@@ -198,7 +198,7 @@ def zenoh_options(connect: list[str] | None, listen: list[str] | None, config: P
 
 def placed_run(chosen, wanted: dict[str, str], out: Path, connect: list[str] | None, listen: list[str] | None,
                config: Path | None, progress: bool, rt_priority: int | None) -> dict:
-    from ctm.placement import run_placed
+    from ctm.apps.placement import run_placed
 
     return run_placed(chosen, wanted, out, zenoh_options(connect, listen, config), progress=progress,
                       rt_priority=rt_priority)
@@ -217,8 +217,8 @@ def agents(
     import zenoh
     from rich.table import Table
 
-    from common.agents import describe
-    from ctm.placement import agents_on
+    from ctm.common.agents import describe
+    from ctm.apps.placement import agents_on
 
     try:
         session = zenoh.open(zenoh_options(connect, listen, config))
@@ -241,7 +241,7 @@ def agents(
 
 
 def show(result: dict, as_json: bool) -> None:
-    from ctm.tables import metrics_table, outcome_line, timing_line
+    from ctm.apps.tables import metrics_table, outcome_line, timing_line
 
     if as_json:
         print(json.dumps(result))
@@ -269,8 +269,8 @@ def arm(
     """Re-arm a plant's gateway after its watchdog tripped. Exits 0 once re-armed, 1 otherwise."""
     import zenoh
 
-    from common.keys import KeyExprError, rearm_key
-    from ctm.transport import zenoh_config
+    from ctm.common.keys import KeyExprError, rearm_key
+    from ctm.runtime.transport import zenoh_config
 
     try:
         key = rearm_key(run_id)
@@ -299,7 +299,7 @@ def drives(as_json: Annotated[bool, typer.Option("--json", help="print a JSON li
     """List the drives a plant can run (the `ctm.drives` entry points) and what each can do."""
     from rich.table import Table
 
-    from services.gateway.drives import listing
+    from ctm.services.gateway.drives import listing
 
     rows = listing()
     if as_json:
@@ -317,7 +317,7 @@ def drives(as_json: Annotated[bool, typer.Option("--json", help="print a JSON li
 def key(out: Annotated[Path, typer.Option(help="the key file to write (readable by you only)")]) -> None:
     """Make a run key: give the same file to a run's plant, controller and recorder (`--key-file`),
     which then accept only each other's messages. `ctm run` makes one per run by itself."""
-    from ctm.runkey import write_key
+    from ctm.runtime.runkey import write_key
 
     try:
         write_key(out)
@@ -331,7 +331,7 @@ def schema(
     out: Annotated[Optional[Path], typer.Option(help="write one <Name>.json per message here")] = None,
 ) -> None:
     """Print the JSON Schemas of the wire messages (for gateways written without Python)."""
-    from common.messages import SCHEMA_HASH, all_schemas
+    from ctm.common.messages import SCHEMA_HASH, all_schemas
 
     schemas = all_schemas()
     if out is None:
@@ -344,8 +344,8 @@ def schema(
 
 
 # Logs, reports, the paper's reproduction and campaigns (issue 4).
-from ctm import bench as _bench, campaign as _campaign, evaluate as _evaluate, layout as _layout  # noqa: E402
-from ctm import report as _report, reproduce as _reproduce  # noqa: E402
+from ctm.apps import bench as _bench, campaign as _campaign, evaluate as _evaluate, layout as _layout  # noqa: E402
+from ctm.apps import report as _report, reproduce as _reproduce  # noqa: E402
 
 app.command("evaluate")(_evaluate.command)
 app.command("report")(_report.command)
@@ -355,7 +355,7 @@ app.command("bench")(_bench.command)
 app.command("layout")(_layout.command)
 
 # One agent per machine, which starts the services of placed runs there (issue 8).
-from ctm import agent as _agent  # noqa: E402
+from ctm.apps import agent as _agent  # noqa: E402
 
 app.command("agent")(_agent.command)
 

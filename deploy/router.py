@@ -16,8 +16,8 @@ from pathlib import Path
 
 import zenoh
 
-from ctm.scheduling import RT_PRIORITY, realtime_priority
-from ctm.transport import zenoh_config
+from ctm.runtime.scheduling import RT_PRIORITY, realtime_priority
+from ctm.runtime.transport import zenoh_config
 
 
 def main() -> None:

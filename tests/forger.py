@@ -14,9 +14,9 @@ import time
 
 import zenoh
 
-from common.auth import new_key, tag
-from common.messages import CODECS, Event, Torque
-from ctm.transport import zenoh_config
+from ctm.common.auth import new_key, tag
+from ctm.common.messages import CODECS, Event, Torque
+from ctm.runtime.transport import zenoh_config
 
 
 def forge(endpoint: str, run: str, stop: threading.Event) -> int:

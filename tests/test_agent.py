@@ -26,16 +26,16 @@ import pytest
 import zenoh
 
 import ctm
-from common.agents import (AgentInfo, Fetch, PlacementError, Start, Stop, decode, deployment, encode, loop_refusal,
+from ctm.common.agents import (AgentInfo, Fetch, PlacementError, Start, Stop, decode, deployment, encode, loop_refusal,
                            parse_on, place)
-from common.keys import agent_key, agent_log_key
-from common.messages import SCHEMA_HASH
-from common.metrics import evaluate
-from common.scenario import ScenarioError, load_scenario, to_json
-from ctm.inproc import run_inproc
-from ctm.launch import free_port
-from ctm.log import read_log
-from ctm.transport import zenoh_config
+from ctm.common.keys import agent_key, agent_log_key
+from ctm.common.messages import SCHEMA_HASH
+from ctm.common.metrics import evaluate
+from ctm.common.scenario import ScenarioError, load_scenario, to_json
+from ctm.apps.inproc import run_inproc
+from ctm.apps.launch import free_port
+from ctm.runtime.log import read_log
+from ctm.runtime.transport import zenoh_config
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 CTM = [sys.executable, "-m", "ctm.cli"]
@@ -89,7 +89,7 @@ def serving(marker: Path) -> list[str]:
     found = []
     for proc in psutil.process_iter(["cmdline"]):
         line = " ".join(proc.info["cmdline"] or ())
-        if "ctm.serve" in line and str(marker) in line:
+        if "ctm.services.serve" in line and str(marker) in line:
             found.append(line)
     return found
 

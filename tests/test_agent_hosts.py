@@ -21,7 +21,7 @@ from typing import Iterator, Sequence
 
 import pytest
 
-from ctm.log import read_log
+from ctm.runtime.log import read_log
 from test_agent import (CTM, DEPLOY, listed, logs, none_left, placed_run, serving, start, terminate, ticking,
                         wait_for_agents)
 from test_hosts import Host, ip, pytestmark as needs_root
@@ -144,11 +144,11 @@ def ask_to_start(net: Star, root: Path, who: str, timeout: float) -> subprocess.
     carry out (a valid request, its requester's token declared), and what came back within `timeout` s."""
     script = f"""
 import zenoh, ctm
-from common.agents import Start, encode
-from common.keys import agent_key, launcher_token
-from common.messages import SCHEMA_HASH
-from common.scenario import load_scenario, to_json
-from ctm.transport import zenoh_config
+from ctm.common.agents import Start, encode
+from ctm.common.keys import agent_key, launcher_token
+from ctm.common.messages import SCHEMA_HASH
+from ctm.common.scenario import load_scenario, to_json
+from ctm.runtime.transport import zenoh_config
 with zenoh.open(zenoh_config([{net.endpoint('desk', 'tls')!r}], (), {str(root / f'{who}.json5')!r})) as session:
     token = session.liveliness().declare_token(launcher_token("not-yours"))
     request = Start(run="not-yours", service="plant", scenario=to_json(load_scenario("paper-2link")), key=bytes(32),

@@ -13,14 +13,14 @@ from pathlib import Path
 import zenoh
 
 import ctm
-from common.agents import AgentInfo, Start, decode, encode
-from common.keys import agent_key, launcher_token
-from common.messages import SCHEMA_HASH
-from common.metrics import evaluate
-from common.scenario import load_scenario, to_json
-from ctm.inproc import run_inproc
-from ctm.launch import free_port
-from ctm.transport import zenoh_config
+from ctm.common.agents import AgentInfo, Start, decode, encode
+from ctm.common.keys import agent_key, launcher_token
+from ctm.common.messages import SCHEMA_HASH
+from ctm.common.metrics import evaluate
+from ctm.common.scenario import load_scenario, to_json
+from ctm.apps.inproc import run_inproc
+from ctm.apps.launch import free_port
+from ctm.runtime.transport import zenoh_config
 from test_agent import CTM, assert_metrics_equal, none_left, placed_run, serving, start, terminate, wait_for_agents
 from test_secure import SECURE, deployment, session_of
 

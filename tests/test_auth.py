@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.auth import RunKeyError, authentic, new_key, parse_key, tag
-from common.scenario import load_scenario
-from ctm.launch import free_port, run_distributed
-from ctm.log import read_log
-from ctm.runkey import read_key, write_key
+from ctm.common.auth import RunKeyError, authentic, new_key, parse_key, tag
+from ctm.common.scenario import load_scenario
+from ctm.apps.launch import free_port, run_distributed
+from ctm.runtime.log import read_log
+from ctm.runtime.runkey import read_key, write_key
 
 RUN = "forged"
 TESTS = Path(__file__).resolve().parent

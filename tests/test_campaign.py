@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from ctm.campaign import CampaignError, builtin_campaigns, load_campaign
+from ctm.apps.campaign import CampaignError, builtin_campaigns, load_campaign
 from ctm.cli import app
-from ctm.log import LogError, read_log
+from ctm.runtime.log import LogError, read_log
 
 SMALL = """
 base = "paper-2link"

@@ -4,8 +4,8 @@ linear nominal model; on the sampled implementations the two agree to within the
 import numpy as np
 from scipy import signal
 
-from common.methods import Gains, cdl_filter, make_estimate
-from common.stability import transition_matrices
+from ctm.common.methods import Gains, cdl_filter, make_estimate
+from ctm.common.stability import transition_matrices
 
 KP, KV, LP, LV, LPSI = 100.0, 20.0, 60.0, 900.0, 21600.0
 

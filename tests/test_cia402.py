@@ -19,14 +19,14 @@ import numpy as np
 import pytest
 from canopen.profiles.p402 import BaseNode402, State402
 
-from common.scenario import ScenarioError, load_scenario
-from ctm.log import read_log
-from services.cia402.dictionary import RPDOS, TPDOS, map_pdos, servo_dictionary
-from services.cia402.drive import Cia402Drive, trouble, unfit_rated
-from services.cia402.emulator import Process, motion
-from services.cia402.power import (ENABLED, FAULT, QUICK_STOP, READY, SWITCH_ON_DISABLED, SWITCHED_ON, command_of,
+from ctm.common.scenario import ScenarioError, load_scenario
+from ctm.runtime.log import read_log
+from ctm.services.cia402.dictionary import RPDOS, TPDOS, map_pdos, servo_dictionary
+from ctm.services.cia402.drive import Cia402Drive, trouble, unfit_rated
+from ctm.services.cia402.emulator import Process, motion
+from ctm.services.cia402.power import (ENABLED, FAULT, QUICK_STOP, READY, SWITCH_ON_DISABLED, SWITCHED_ON, command_of,
                                    next_state, statusword)
-from services.cia402.settings import (default_rated_torque, from_increments, from_per_mille, settings_of,
+from ctm.services.cia402.settings import (default_rated_torque, from_increments, from_per_mille, settings_of,
                                       to_increments, to_per_mille)
 from test_services import PATIENT_WATCHDOG, assert_all_end_cleanly, started_run, stop_controller_for
 

@@ -12,8 +12,8 @@ import time
 
 import pytest
 
-from ctm.clock import wait_until
-from ctm.scheduling import realtime_priority, tighten_timer_slack
+from ctm.runtime.clock import wait_until
+from ctm.runtime.scheduling import realtime_priority, tighten_timer_slack
 
 PR_GET_TIMERSLACK = 30
 

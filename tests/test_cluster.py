@@ -26,10 +26,10 @@ import pytest
 from distributed import Client
 from typer.testing import CliRunner
 
-from common.scenario import load_scenario
+from ctm.common.scenario import load_scenario
 from ctm.cli import app
-from ctm.cluster import Share, VersionMismatch, identity, run_on_worker
-from ctm.launch import free_port
+from ctm.apps.cluster import Share, VersionMismatch, identity, run_on_worker
+from ctm.apps.launch import free_port
 from test_campaign import complete, read_csv, write
 from test_hosts import Host, ip
 
@@ -173,7 +173,7 @@ def running_a_run(workers: list[subprocess.Popen], campaign_proc: subprocess.Pop
     while time.monotonic() < deadline:
         assert campaign_proc.poll() is None, campaign_proc.communicate()[1]
         for proc in workers:
-            if any("ctm.serve" in " ".join(child.cmdline()) for child in children(proc.pid)):
+            if any("ctm.services.serve" in " ".join(child.cmdline()) for child in children(proc.pid)):
                 return proc
         time.sleep(0.1)
     raise AssertionError("no worker started a run")
@@ -188,7 +188,7 @@ def children(pid: int) -> list[psutil.Process]:
 
 @pytest.mark.parametrize("preload, shown", [
     ("import ctm\nctm.__version__ = '0.0.0+other'\n", "ctm 0.0.0+other"),
-    ("import common.messages\ncommon.messages.SCHEMA_HASH = '000000000000'\n", "schema 000000000000"),
+    ("import ctm.common.messages\ncommon.messages.SCHEMA_HASH = '000000000000'\n", "schema 000000000000"),
 ])
 def test_workers_of_another_version_are_refused_naming_both(tmp_path: Path, preload: str, shown: str) -> None:
     other = write(tmp_path, preload, "other_version.py")  # what that worker's ctm reports

@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.messages import CODECS, Event
-from common.scenario import load_scenario
-from ctm.log import LogWriter, read_log
-from ctm.runkey import write_key
-from services.gateway.drives import DriveError, check, drive_class, listing
-from services.recorder.service import Recording
+from ctm.common.messages import CODECS, Event
+from ctm.common.scenario import load_scenario
+from ctm.runtime.log import LogWriter, read_log
+from ctm.runtime.runkey import write_key
+from ctm.services.gateway.drives import DriveError, check, drive_class, listing
+from ctm.services.recorder.service import Recording
 
 ROOT = Path(__file__).resolve().parent.parent
 TESTS = Path(__file__).resolve().parent

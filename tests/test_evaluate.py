@@ -10,10 +10,10 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 from typer.testing import CliRunner
 
-from common.scenario import load_scenario
-from ctm.campaign import record_inproc
+from ctm.common.scenario import load_scenario
+from ctm.apps.campaign import record_inproc
 from ctm.cli import app
-from ctm.evaluate import metric_tables
+from ctm.apps.evaluate import metric_tables
 
 SHORT = ["duration=0.3", "steady_window=0.1"]
 

@@ -4,8 +4,8 @@ import math
 
 import numpy as np
 
-from common.gateway import Gateway, Limits
-from common.messages import Torque
+from ctm.common.gateway import Gateway, Limits
+from ctm.common.messages import Torque
 
 LIMITS = Limits(torque=np.array([10.0, 5.0]), rate=1000.0, watchdog_misses=3, watchdog_timeout=1.0)
 

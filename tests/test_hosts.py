@@ -20,9 +20,9 @@ from typing import Iterator
 import numpy as np
 import pytest
 
-from common.scenario import load_scenario, to_json
-from ctm.inproc import run_inproc
-from ctm.log import read_log
+from ctm.common.scenario import load_scenario, to_json
+from ctm.apps.inproc import run_inproc
+from ctm.runtime.log import read_log
 from test_services import write_key_file
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
@@ -81,7 +81,7 @@ def spread_run(tmp_path: Path, scenario, run: str, link_rate: str | None = None)
             throttle(b, link_rate)
         router_at = f"tcp/{a.address}:7447"
         router = a.run(sys.executable, str(DEPLOY / "router.py"), "--listen", router_at, stdout=subprocess.DEVNULL)
-        serve = [sys.executable, "-m", "ctm.serve"]
+        serve = [sys.executable, "-m", "ctm.services.serve"]
         common = [str(spec), "--run", run, "--connect", router_at, "--peer-timeout", "30",
                   "--key-file", str(write_key_file(tmp_path))]
         try:

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from common.metrics import evaluate
-from common.scenario import load_scenario
+from ctm.common.metrics import evaluate
+from ctm.common.scenario import load_scenario
 from ctm.cli import app
-from ctm.inproc import run_inproc
+from ctm.apps.inproc import run_inproc
 
 runner = CliRunner()
 KEYS = {"method", "steps", "rms_tracking_error", "steady_state_error", "rms_velocity_estimation_error"}

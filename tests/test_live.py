@@ -7,9 +7,9 @@ from pathlib import Path
 
 from websockets.sync.client import connect
 
-from common.scenario import load_scenario
-from ctm.launch import free_port, run_distributed
-from ctm.log import channel_schemas
+from ctm.common.scenario import load_scenario
+from ctm.apps.launch import free_port, run_distributed
+from ctm.runtime.log import channel_schemas
 
 SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk serves (the Foxglove app speaks it)
 MESSAGE_DATA = 0x01  # first byte of a binary server frame carrying a message

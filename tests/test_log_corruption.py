@@ -18,11 +18,11 @@ from mcap.records import ChunkIndex
 from rich.console import Console
 from typer.testing import CliRunner
 
-from common.messages import MESSAGES
-from common.scenario import load_scenario
-from ctm.campaign import load_campaign, mcap_path, record_inproc, reuse
+from ctm.common.messages import MESSAGES
+from ctm.common.scenario import load_scenario
+from ctm.apps.campaign import load_campaign, mcap_path, record_inproc, reuse
 from ctm.cli import app
-from ctm.log import LogWriter, read_log, topic
+from ctm.runtime.log import LogWriter, read_log, topic
 
 TICKS = 1000  # duration=1 at 1 kHz
 CRC_AT = 1 + 8 + 3 * 8  # in a Chunk record: opcode, length, start and end time, uncompressed size, then the CRC

@@ -5,10 +5,10 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from common.messages import MESSAGES
-from ctm.views import VIEW_TOPICS
-from common.scenario import load_scenario
-from ctm.campaign import record_inproc
+from ctm.common.messages import MESSAGES
+from ctm.runtime.views import VIEW_TOPICS
+from ctm.common.scenario import load_scenario
+from ctm.apps.campaign import record_inproc
 
 
 def test_every_channel_is_json_with_an_object_schema_of_flat_arrays(tmp_path: Path) -> None:
@@ -17,7 +17,7 @@ def test_every_channel_is_json_with_an_object_schema_of_flat_arrays(tmp_path: Pa
         reader = make_reader(f)
         summary = reader.get_summary()
         channels = {c.topic: c for c in summary.channels.values()}
-        assert set(channels) == {f"/{kind}" for kind in MESSAGES} | set(VIEW_TOPICS)  # the viewers' too (ctm.views)
+        assert set(channels) == {f"/{kind}" for kind in MESSAGES} | set(VIEW_TOPICS)  # the viewers' too (ctm.runtime.views)
         for channel in channels.values():
             schema = summary.schemas[channel.schema_id]
             body = json.loads(schema.data)

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from common.discretisation import integrator_chain, sampled_observer
-from common.methods import Gains, make_estimate
+from ctm.common.discretisation import integrator_chain, sampled_observer
+from ctm.common.methods import Gains, make_estimate
 
 T = 1e-3
 GAINS = Gains.from_bandwidths(np.array([10.0, 30.0]), np.array([30.0, 50.0]), np.array([21600.0, 10000.0]))

@@ -4,12 +4,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from ctm.inproc import run_inproc
-from common.metrics import evaluate
-from common.mujoco_model import MujocoPlant, load_mujoco
-from common.plant import Friction, RigidBodyPlant
-from common.robots import ROBOTS, load_robot
-from common.scenario import load_scenario
+from ctm.apps.inproc import run_inproc
+from ctm.common.metrics import evaluate
+from ctm.common.mujoco_model import MujocoPlant, load_mujoco
+from ctm.common.plant import Friction, RigidBodyPlant
+from ctm.common.robots import ROBOTS, load_robot
+from ctm.common.scenario import load_scenario
 
 MISMATCH = {"inertia_scale": np.array([1.1, 0.9, 1.15, 0.9, 1.1, 1.2]), "payload_mass": 0.5,
             "payload_com": np.array([0.0, 0.0, 0.05])}

@@ -17,13 +17,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common.loop import run_loop
-from common.outcome import verdict
-from common.scenario import Scenario, ScenarioError, load_scenario
-from common.setup import robot_of, validate
-from ctm.launch import free_port
-from ctm.log import read_log
-from services.gateway.drives import open_drive
+from ctm.common.loop import run_loop
+from ctm.common.outcome import verdict
+from ctm.common.scenario import Scenario, ScenarioError, load_scenario
+from ctm.common.setup import robot_of, validate
+from ctm.apps.launch import free_port
+from ctm.runtime.log import read_log
+from ctm.services.gateway.drives import open_drive
 from test_services import write_key_file
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
@@ -137,7 +137,7 @@ def test_a_router_killed_mid_run_is_called_the_link_in_the_log_and_the_services_
                               stdout=subprocess.DEVNULL)
     mcap = tmp_path / "cut.mcap"
     extra = {"plant": ["--progress"], "recorder": ["--out", str(mcap)]}
-    services = {name: subprocess.Popen([sys.executable, "-m", "ctm.serve", name, "paper-2link", "--run", "cut",
+    services = {name: subprocess.Popen([sys.executable, "-m", "ctm.services.serve", name, "paper-2link", "--run", "cut",
                                         "--set", "duration=60", "--config", str(DEPLOY / f"{name}.json5"),
                                         "--connect", endpoint, "--key-file", str(key), *extra.get(name, [])],
                                        stdout=subprocess.PIPE if name == "plant" else subprocess.DEVNULL,

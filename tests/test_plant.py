@@ -5,12 +5,12 @@ import pinocchio as pin
 import pytest
 from scipy.integrate import solve_ivp
 
-import common.plant as plant_module
-from common.disturbance import KINDS, disturbance_table
-from common.plant import Friction, RigidBodyPlant
-from common.robots import load_robot
-from common.scenario import load_scenario
-from common.sensors import Encoder, Tachometer
+import ctm.common.plant as plant_module
+from ctm.common.disturbance import KINDS, disturbance_table
+from ctm.common.plant import Friction, RigidBodyPlant
+from ctm.common.robots import load_robot
+from ctm.common.scenario import load_scenario
+from ctm.common.sensors import Encoder, Tachometer
 
 TICKS, PERIOD = 300, 1e-3
 BOUND = 1e-6  # a tenth of the Panda encoder's count, in q and in q̇

@@ -10,12 +10,12 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from common.keys import run_wildcard
-from common.messages import CODECS
-from common.scenario import load_scenario
-from ctm.log import LogWriter
-from ctm.transport import Stopped
-from services.recorder.service import record
+from ctm.common.keys import run_wildcard
+from ctm.common.messages import CODECS
+from ctm.common.scenario import load_scenario
+from ctm.runtime.log import LogWriter
+from ctm.runtime.transport import Stopped
+from ctm.services.recorder.service import record
 from test_transport import pair, state
 
 

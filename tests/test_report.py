@@ -8,11 +8,11 @@ import matplotlib.image as mpimg
 import pytest
 from typer.testing import CliRunner
 
-from common.scenario import load_scenario
-from ctm.campaign import record_inproc
+from ctm.common.scenario import load_scenario
+from ctm.apps.campaign import record_inproc
 from ctm.cli import app
-from ctm.log import read_log
-from ctm.report import QUANTITIES, labels_for, markdown_table, plot_metric
+from ctm.runtime.log import read_log
+from ctm.apps.report import QUANTITIES, labels_for, markdown_table, plot_metric
 
 SHORT = ["duration=0.3", "steady_window=0.1"]
 

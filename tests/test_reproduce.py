@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from common.scenario import load_scenario
-from ctm.campaign import Outcome, Run
-from ctm.reproduce import TABLES, family_tables, paper_table
+from ctm.common.scenario import load_scenario
+from ctm.apps.campaign import Outcome, Run
+from ctm.apps.reproduce import TABLES, family_tables, paper_table
 
 
 def outcome(method: str, metrics: dict, kind: str = "sinusoids", seed: int = 0) -> Outcome:

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from common.robots import ROBOTS, TwoLinkParameters, load_robot, panda_urdf_path
+from ctm.common.robots import ROBOTS, TwoLinkParameters, load_robot, panda_urdf_path
 
 
 def closed_form(q: np.ndarray, dq: np.ndarray, theta: np.ndarray):

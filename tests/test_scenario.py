@@ -5,9 +5,9 @@ import sys
 
 import pytest
 
-from common.scenario import ScenarioError, builtin_names, load_scenario, per_joint
-from common.setup import controller_of, robot_of
-from services.gateway.drives import open_drive
+from ctm.common.scenario import ScenarioError, builtin_names, load_scenario, per_joint
+from ctm.common.setup import controller_of, robot_of
+from ctm.services.gateway.drives import open_drive
 
 
 def test_builtins_load_and_build():

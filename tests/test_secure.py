@@ -17,12 +17,12 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common.messages import CODECS, Event, Torque
-from common.scenario import load_scenario, to_json
-from ctm.launch import Services, free_port
-from ctm.log import read_log
+from ctm.common.messages import CODECS, Event, Torque
+from ctm.common.scenario import load_scenario, to_json
+from ctm.apps.launch import Services, free_port
+from ctm.runtime.log import read_log
 from test_services import write_key_file
-from ctm.transport import zenoh_config
+from ctm.runtime.transport import zenoh_config
 
 SECURE = Path(__file__).resolve().parent.parent / "deploy" / "secure"
 RUN = "guarded"

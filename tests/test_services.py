@@ -23,17 +23,17 @@ import numpy as np
 import pytest
 import zenoh
 
-from common.keys import rearm_key, scenario_key
-from ctm.inproc import run_inproc
-from common.messages import CODECS, Torque
-from common.metrics import evaluate
-from common.robots import load_robot
-from common.scenario import ScenarioError, from_json, load_scenario, to_json
-from common.setup import gateway_of
-from ctm.launch import LaunchError, Services, commands, free_port, run_distributed
-from ctm.log import read_log
-from ctm.runkey import read_key, write_key
-from ctm.transport import open_node, zenoh_config
+from ctm.common.keys import rearm_key, scenario_key
+from ctm.apps.inproc import run_inproc
+from ctm.common.messages import CODECS, Torque
+from ctm.common.metrics import evaluate
+from ctm.common.robots import load_robot
+from ctm.common.scenario import ScenarioError, from_json, load_scenario, to_json
+from ctm.common.setup import gateway_of
+from ctm.apps.launch import LaunchError, Services, commands, free_port, run_distributed
+from ctm.runtime.log import read_log
+from ctm.runtime.runkey import read_key, write_key
+from ctm.runtime.transport import open_node, zenoh_config
 from test_transport import state
 
 TICK_KINDS = ("state", "torque", "telemetry", "truth")
@@ -139,7 +139,7 @@ def test_a_controller_given_another_scenario_is_refused_before_tick_0_naming_the
     shared = ["paper-2link", "--run", "two-minds", "--key-file", str(key), "--peer-timeout", "30"]
     sets = {"plant": ["--listen", endpoint], "controller": ["--connect", endpoint, "--set", "control.method=OB"],
             "recorder": ["--connect", endpoint, "--out", str(tmp_path / "two-minds.mcap")]}
-    procs = {name: subprocess.Popen([sys.executable, "-m", "ctm.serve", name, *shared, *extra],
+    procs = {name: subprocess.Popen([sys.executable, "-m", "ctm.services.serve", name, *shared, *extra],
                                     stderr=subprocess.PIPE, text=True) for name, extra in sets.items()}
     errors = {name: proc.communicate(timeout=90)[1] for name, proc in procs.items()}
     assert procs["controller"].returncode == 2, errors
@@ -158,7 +158,7 @@ def test_a_bad_scenario_is_refused_before_any_service_starts(tmp_path: Path) -> 
 
 def test_a_failing_service_stops_the_run_and_is_quoted(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # Skip the launcher's own check, so that the controller process meets the bad gains itself.
-    monkeypatch.setattr("ctm.launch.validate", lambda scenario: None)
+    monkeypatch.setattr("ctm.apps.launch.validate", lambda scenario: None)
     unstable = load_scenario("paper-2link", ["duration=0.5", "control.wc=2000"])
     with pytest.raises(LaunchError, match=r"controller exited with 2:\n.*stability check"):
         run_distributed(unstable, tmp_path, progress=False)
@@ -261,7 +261,7 @@ def test_services_run_as_clients_of_a_router_with_the_deploy_configs(tmp_path: P
     mcap = tmp_path / "routed.mcap"
     extra, key_file = {"recorder": ["--out", str(mcap)]}, write_key_file(tmp_path)
     try:
-        clients = {name: subprocess.Popen([sys.executable, "-m", "ctm.serve", name, "paper-2link", "--run", "routed",
+        clients = {name: subprocess.Popen([sys.executable, "-m", "ctm.services.serve", name, "paper-2link", "--run", "routed",
                                            "--set", "duration=0.5", "--config", str(deploy / f"{name}.json5"),
                                            "--connect", endpoint, "--key-file", str(key_file), *extra.get(name, [])],
                                           stderr=subprocess.PIPE, text=True)
@@ -383,7 +383,7 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state_and_the_controlle
 def test_a_service_refused_a_realtime_priority_says_so_and_carries_on(tmp_path: Path) -> None:
     """Without CAP_SYS_NICE (dropped from the bounding set) SCHED_FIFO is refused: a notice, then
     the service's ordinary work (here: waiting for a plant that never comes)."""
-    out = subprocess.run(["setpriv", "--bounding-set=-sys_nice", sys.executable, "-m", "ctm.serve", "controller",
+    out = subprocess.run(["setpriv", "--bounding-set=-sys_nice", sys.executable, "-m", "ctm.services.serve", "controller",
                           "paper-2link", "--set", "clock.mode=realtime", "--run", "humble", "--peer-timeout", "1",
                           "--connect", f"tcp/127.0.0.1:{free_port()}", "--key-file", str(write_key_file(tmp_path))],
                          capture_output=True, text=True, timeout=60)

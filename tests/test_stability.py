@@ -7,8 +7,8 @@ import sys
 import numpy as np
 from typer.testing import CliRunner
 
-from common.methods import Gains, make_estimate
-from common.stability import check, transition_matrices
+from ctm.common.methods import Gains, make_estimate
+from ctm.common.stability import check, transition_matrices
 from ctm.cli import app
 
 runner = CliRunner()

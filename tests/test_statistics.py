@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from common.statistics import differing, dotted, flatten, group, reduction, spread
+from ctm.common.statistics import differing, dotted, flatten, group, reduction, spread
 
 
 def test_flatten_gives_a_column_per_joint_and_per_nested_key() -> None:

@@ -10,12 +10,12 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common.auth import new_key
-from common.keys import (KeyExprError, check_run_id, data_key, data_keys, parse_token, run_wildcard, token_key,
+from ctm.common.auth import new_key
+from ctm.common.keys import (KeyExprError, check_run_id, data_key, data_keys, parse_token, run_wildcard, token_key,
                          tokens_of_run)
-from common.messages import CODECS, SCHEMA_HASH, State, Torque
-from ctm.launch import free_port
-from ctm.transport import PeerError, decode, non_finite_field, open_node, publisher_options, zenoh_config
+from ctm.common.messages import CODECS, SCHEMA_HASH, State, Torque
+from ctm.apps.launch import free_port
+from ctm.runtime.transport import PeerError, decode, non_finite_field, open_node, publisher_options, zenoh_config
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 

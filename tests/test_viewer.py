@@ -17,13 +17,13 @@ import pinocchio as pin
 import pytest
 from mcap.reader import make_reader
 
-from common.messages import MESSAGES, Counts, Event
-from common.robots import Robot, load_robot
-from common.scenario import load_scenario
-from ctm.launch import run_distributed
-from ctm.layout import SCRIPT_PREFIX, path_topic
-from ctm.log import channel_schemas
-from ctm.views import FOXGLOVE_SCHEMAS, VIEW_TOPICS, log_line
+from ctm.common.messages import MESSAGES, Counts, Event
+from ctm.common.robots import Robot, load_robot
+from ctm.common.scenario import load_scenario
+from ctm.apps.launch import run_distributed
+from ctm.apps.layout import SCRIPT_PREFIX, path_topic
+from ctm.runtime.log import channel_schemas
+from ctm.runtime.views import FOXGLOVE_SCHEMAS, VIEW_TOPICS, log_line
 from foxglove_family import foxglove_schemas, parse_channels, require_node, studio_parser
 
 OWN_TOPICS = {f"/{kind}" for kind in MESSAGES}

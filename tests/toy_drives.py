@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from common.drive import Drive, Reading
+from ctm.common.drive import Drive, Reading
 
 
 class StillArm(Drive):

@@ -20,10 +20,10 @@ from pathlib import Path
 
 from PIL import Image
 
-from common.scenario import load_scenario
-from ctm.launch import run_distributed
-from ctm.layout import layout, log_topics
-from ctm.log import read_log
+from ctm.common.scenario import load_scenario
+from ctm.apps.launch import run_distributed
+from ctm.apps.layout import layout, log_topics
+from ctm.runtime.log import read_log
 
 HERE = Path(__file__).resolve().parent
 COLOURS = 96  # a palette PNG of the screenshot: a fifth of its size, no visible loss on flat UI colours

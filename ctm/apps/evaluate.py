@@ -1,0 +1,120 @@
+"""`ctm evaluate`: a run's metrics from its MCAP alone, with the same keys as `ctm run --json`."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Optional, Sequence
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from ctm.common.metrics import evaluate
+from ctm.common.statistics import flatten
+from ctm.runtime.log import Log, LogError, read_log
+from ctm.apps.tables import ROWS
+
+TIMING = (("deadline_misses", "misses"), ("rtt_us.p50", "RTT p50 [µs]"), ("rtt_us.p99", "RTT p99 [µs]"),
+          ("rtt_us.max", "RTT max [µs]"))
+
+
+def evaluate_log(path: Path, steady_window: float | None = None) -> tuple[dict, Log]:
+    """The metrics of the run in `path` (plus "mcap", "warning" when it is truncated and "problems" when it
+    is damaged: the metrics are then those of what could be read)."""
+    log = read_log(path)
+    result = evaluate(log.trace, steady_window, log.complete) | {"mcap": str(path)}
+    if not log.complete:
+        result["warning"] = log.warning
+    if log.problems:
+        result["problems"] = log.problems
+    return result, log
+
+
+def fmt(value: object) -> str:
+    if isinstance(value, float):
+        return "—" if math.isnan(value) else f"{value:.4f}"
+    return "—" if value is None else str(value)
+
+
+def whole(value: object) -> str:
+    """Microseconds and counts: whole numbers are precise enough."""
+    return fmt(round(value) if isinstance(value, float) else value)
+
+
+TextTable = tuple[str, list[str], list[list[str]]]  # title, header, rows
+
+
+def metric_tables(results: list[dict], labels: list[str]) -> list[TextTable]:
+    """One table per metric, as the paper's Tables III and IV: a row per run, a column per joint."""
+    joints = max(len(r["rms_tracking_error"]) for r in results)
+    header = ["run", "method", *(f"joint {j + 1}" for j in range(joints))]
+    tables = []
+    for key, title in ROWS:
+        rows = [[label, r["method"], *map(fmt, r[key])] for r, label in zip(results, labels) if r.get(key) is not None]
+        if rows:
+            tables.append((title, header, rows))
+    if any(r.get("mode") == "realtime" or r.get("deadline_misses") for r in results):
+        rows = [[label, r["method"], *(whole(flatten(r).get(key)) for key, _ in TIMING)] for r, label in zip(results, labels)]
+        tables.append(("timing", ["run", "method", *(name for _, name in TIMING)], rows))
+    return tables
+
+
+def rich_table(title: str, header: list[str], rows: list[list[str]]) -> Table:
+    table = Table(title=escape(title), min_width=len(title) + 4)  # a title that does not wrap
+    for i, name in enumerate(header):
+        table.add_column(escape(name), justify="left" if i < 2 else "right")
+    for row in rows:
+        table.add_row(*map(escape, row))
+    return table
+
+
+def print_lines(console: Console, severity: str, lines: Sequence[str]) -> None:
+    """Problems as `error: …` or `warning: …`, one line each, however wide."""
+    colour = "red" if severity == "error" else "yellow"
+    for line in lines:
+        console.print(f"[{colour}]{severity}:[/{colour}] {escape(line)}", highlight=False, soft_wrap=True)
+
+
+def command(
+    logs: Annotated[list[Path], typer.Argument(help="MCAP logs written by a run", show_default=False)],
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object per log, one per line")] = False,
+    steady_window: Annotated[Optional[float], typer.Option(
+        help="steady-state window [s]; default: the scenario's steady_window")] = None,
+) -> None:
+    """Compute a run's metrics and outcome from its MCAP alone.
+
+    Exits 0 if every run's outcome is ok, 3 if any is degraded, safe-state or aborted, 2 if a file
+    is not a ctm log or is damaged (a line per problem on stderr; what was read is still printed).
+    A truncated log (its recorder was killed) is evaluated up to its last complete chunk, with a warning."""
+    err = Console(stderr=True)
+    results, failed = [], False
+    for path in logs:
+        try:
+            result, _ = evaluate_log(path, steady_window)
+        except LogError as error:
+            print_lines(err, "error", error.lines)
+            failed = True
+            continue
+        print_lines(err, "warning", [result["warning"]] if "warning" in result else [])
+        print_lines(err, "error", result.get("problems", []))
+        failed = failed or "problems" in result
+        results.append(result)
+    if as_json or len(results) == 1:
+        from ctm.cli import show  # cli imports this module: import at call time
+
+        for result in results:
+            show(result, as_json)
+    elif results:
+        out = Console()
+        labels = [Path(r["mcap"]).stem + (" (truncated)" if "warning" in r else "")
+                  + (" (damaged)" if "problems" in r else "") for r in results]
+        for table in metric_tables(results, labels):
+            out.print(rich_table(*table))
+    raise typer.Exit(2 if failed else exit_code(results))
+
+
+def exit_code(results: list[dict]) -> int:
+    """0 when every run's outcome is ok, else 3 (the README's table of exit codes)."""
+    return 0 if all(r.get("outcome") == "ok" for r in results) else 3

@@ -1,0 +1,32 @@
+"""The run's secret key on disk: what the launcher gives its services, what `ctm key` makes.
+
+A key file is the key in hex on one line, readable by its owner only. Every service of a run
+(plant, controller, recorder) needs the same one: it authenticates what they send each other
+(common/auth.py).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from ctm.common.auth import RunKeyError, key_text, new_key, parse_key
+
+
+def write_key(path: Path, key: bytes | None = None) -> bytes:
+    """`key` (default: a new one), written to `path` (mode 0600); returns it."""
+    key = new_key() if key is None else key
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(key_text(key))
+    return key
+
+
+def read_key(path: Path) -> bytes:
+    """The key in `path`, or a RunKeyError naming the file and what is wrong."""
+    try:
+        return parse_key(Path(path).read_text(), str(path))
+    except OSError as err:
+        raise RunKeyError(f"--key-file {path}: {err.strerror or err}") from None

@@ -1,0 +1,61 @@
+"""`ctm emulate cia402`: emulated CiA 402 servos for the CiA 402 drive to run against.
+
+The command alone, with what it runs imported when it runs, so that `ctm` starts without loading
+python-can, canopen and the simulator.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from typing import Annotated, Optional
+
+import typer
+
+from ctm.runtime.scheduling import RT_PRIORITY
+
+
+def emulate(
+    scenario: Annotated[str, typer.Argument(help="built-in scenario name or TOML path: the arm, and plant.options")],
+    channel: Annotated[Optional[str], typer.Option(help="the bus channel (sets plant.options.channel)")] = None,
+    port: Annotated[Optional[int], typer.Option(help="udp_multicast's port (sets plant.options.port)")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="FIELD=VALUE override, repeatable")] = None,
+    rt_priority: Annotated[int, typer.Option(
+        "--rt-priority", min=0, max=99, help="SCHED_FIFO priority of the servos' thread (0: normal)")] = RT_PRIORITY,
+) -> None:
+    """Emulated CiA 402 servos of the scenario's arm on a python-can bus, until SIGTERM or SIGINT."""
+    import can
+
+    from ctm.common.scenario import ScenarioError, load_scenario
+    from ctm.common.setup import robot_of
+    from ctm.runtime.scheduling import realtime_priority
+    from ctm.services.cia402.emulator import FAULT, Emulator
+    from ctm.services.cia402.settings import settings_of
+    sets = [*(set_ or []), *([f"plant.options.channel={channel}"] if channel else []),
+            *([f"plant.options.port={port}"] if port is not None else [])]
+    try:
+        chosen = load_scenario(scenario, sets)
+        settings = settings_of(chosen, robot_of(chosen).dof)
+    except ScenarioError as err:
+        print(f"emulator: {err}", file=sys.stderr)
+        raise typer.Exit(2)
+    stop = threading.Event()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: stop.set())
+    bus = f"{settings.options.interface} {settings.options.channel}"
+    try:
+        with realtime_priority(rt_priority) as refused:  # the notifier thread, started here, keeps it
+            emulator = Emulator(chosen, settings)
+    except (can.CanError, OSError) as err:
+        print(f"emulator: cannot open the bus {bus}: {err}", file=sys.stderr)
+        raise typer.Exit(1)
+    try:
+        if refused:
+            print(f"emulator: SCHED_FIFO refused ({refused}): normal priority", file=sys.stderr)
+        ids = ", ".join(map(str, settings.node_ids))
+        print(f"ready: {len(emulator.servos)} servos (nodes {ids}) of {chosen.robot} on {bus}, in {FAULT}", flush=True)
+        while not stop.wait(0.5):
+            pass
+    finally:
+        emulator.close()

@@ -1,0 +1,81 @@
+"""The controller process: the core's ControllerSide behind Zenoh.
+
+Event-driven, with no timer of its own: each State in gives one Torque and one Telemetry out,
+so whoever publishes State (a simulator or a drive gateway) sets the pace. It subscribes to
+State only, never to Truth. A State it cannot use is reported as an Event and skipped.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import zenoh
+
+from ctm.common.loop import ControllerSide
+from ctm.common.messages import CODECS, State
+from ctm.common.scenario import Scenario
+from ctm.runtime.transport import decode, non_finite_field, open_node
+
+FINISH_TIMEOUT_S = 60.0  # how long the controller waits for the plant to end the run
+# The plant's end Event travels at data priority and may overtake the last States (real-time
+# priority): answer what still comes for this long.
+END_GRACE_S = 0.2
+
+
+def state_problem(state: State, dof: int) -> str:
+    """Why the controller cannot use `state` ("" if it can)."""
+    for name, values in (("q", state.q), ("dq", state.dq), ("applied", state.applied or None)):
+        if values is not None and len(values) != dof:
+            return f"State {state.seq}: {len(values)} values of {name} for {dof} joints"
+    field = non_finite_field(state)
+    return f"State {state.seq}: non-finite {field}" if field else ""
+
+
+def run_over(payload: bytes) -> bool:
+    """Whether an Event is the plant's end (or abort) of the run."""
+    event, _ = decode("event", payload)
+    return event is not None and event.source == "plant" and event.kind in ("end", "aborted")
+
+
+def main(scenario: Scenario, config: zenoh.Config, run: str, key: bytes, peer_timeout: float = 10.0) -> None:
+    """Serve one run as its controller, until it has answered the run's last State or the plant
+    has ended the run (a realtime link may have dropped the last States)."""
+    controller = ControllerSide(scenario)
+    dof = controller.law.robot.dof
+    last = scenario.steps - 1
+    encode_torque, encode_telemetry = CODECS["torque"].encode, CODECS["telemetry"].encode
+    with open_node("controller", run, scenario.clock.mode, config, key, scenario) as node:
+        node.subscribe(node.keys["state"])
+        node.subscribe(node.keys["event"])
+        torques, telemetry = node.publisher("torque"), node.publisher("telemetry")
+        node.announce()
+        node.wait_for(("plant",), peer_timeout)
+        node.required = frozenset({"plant"})
+        over_by = None  # once the plant has ended the run: how long its last States may still come
+        forged = 0
+        while (item := node.next(None if over_by is None else max(0.0, over_by - time.monotonic()))) is not None:
+            kind, payload, _, authentic = item
+            if not authentic:  # not from the run's plant: a State never steered, an Event never ended the run
+                forged += 1
+                if forged == 1:
+                    node.event(0.0, "forged", f"a message on {kind} without the run's authenticator: ignored (any more too)")
+                continue
+            if kind == "event":
+                if over_by is None and run_over(payload):
+                    over_by = time.monotonic() + END_GRACE_S
+                    node.required = frozenset()  # the plant may now leave: the run is over
+                continue
+            state, why = decode("state", payload)
+            why = why or state_problem(state, dof)
+            if why:
+                node.event(0.0 if state is None else state.t, "rejected", why, -1 if state is None else state.seq)
+                continue
+            torque, telemetry_message = controller.step(state)
+            torques.put(encode_torque(torque))
+            telemetry.put(encode_telemetry(telemetry_message))
+            if state.seq == last:  # not >=: a stray State from outside must not end the run
+                break
+        # Leave after the plant, so that our token's removal cannot overtake the last Torque.
+        if not node.wait_gone("plant", FINISH_TIMEOUT_S):
+            print(f"controller: the plant of run {run} did not end within {FINISH_TIMEOUT_S:g} s", file=sys.stderr)

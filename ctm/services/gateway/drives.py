@@ -1,0 +1,102 @@
+"""Which drive a run uses: the `ctm.drives` entry points, or any `module:Class`.
+
+Built-in drives (the two simulators, the CiA 402 drive) and third-party ones are registered in
+their package's metadata under the entry-point group `ctm.drives`:
+
+    [project.entry-points."ctm.drives"]
+    mydrive = "mypackage.drive:MyDrive"
+
+A scenario's `plant.drive` (or `--drive`) names one of them, or gives `module:Class` directly
+(the module importable from where the plant runs). Whatever cannot work is refused before tick 0,
+in one line naming the drive and what it lacks.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+from importlib.metadata import EntryPoint, entry_points
+
+from ctm.common.drive import Drive, capabilities, missing_members
+from ctm.common.scenario import Scenario, ScenarioError
+
+GROUP = "ctm.drives"
+
+
+class DriveError(ScenarioError):
+    """A drive that cannot be used for this run, with the reason."""
+
+
+def registered() -> dict[str, EntryPoint]:
+    return {ep.name: ep for ep in entry_points(group=GROUP)}
+
+
+def drive_class(name: str) -> type:
+    """The class a drive name stands for, checked against the interface."""
+    found = registered()
+    if name in found:
+        target = found[name].value
+    elif ":" in name:
+        target = name
+    else:
+        raise DriveError(f"plant.drive: unknown drive {name!r}: registered drives are {', '.join(sorted(found))}, "
+                         "or give module:Class")
+    module_name, _, class_name = target.partition(":")
+    if "" not in sys.path and os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())  # `module:Class` names a module where the command runs, as `python -m` finds it
+    try:
+        cls = getattr(importlib.import_module(module_name), class_name)
+    except Exception as err:  # a user's module may raise anything while it loads, a SyntaxError too
+        raise DriveError(f"plant.drive: cannot load drive {name!r} ({target}): {type(err).__name__}: {err}") from None
+    if not isinstance(cls, type):
+        raise DriveError(f"plant.drive: {target} is not a class")
+    if missing := missing_members(cls):
+        raise DriveError(f"plant.drive: {target} does not implement the drive interface: missing {', '.join(missing)}")
+    # A class written without subclassing Drive gets its defaults for what it leaves out.
+    return cls if issubclass(cls, Drive) else type(cls.__name__, (cls, Drive), {"__module__": cls.__module__})
+
+
+def unfit(cls: type, scenario: Scenario, name: str) -> list[str]:
+    """Why a drive class cannot run `scenario`, from its capabilities alone (empty: it can)."""
+    can = capabilities(cls)
+    found = []
+    if scenario.control.method == "CV" and not can["velocity"]:
+        found.append(f"method CV needs measured velocities and drive {name} measures none: use OB, PM, CDL or FD")
+    if scenario.clock.mode == "lockstep" and not can["lockstep"]:
+        found.append(f"drive {name} cannot step in lockstep: run it with clock.mode = \"realtime\"")
+    return found
+
+
+def check(scenario: Scenario) -> type:
+    """The drive class of `scenario`, or a DriveError saying why it cannot run it."""
+    name = scenario.plant.drive
+    cls = drive_class(name)
+    if problems := unfit(cls, scenario, name):
+        raise DriveError("; ".join(problems))
+    return cls
+
+
+def open_drive(scenario: Scenario, dof: int) -> Drive:
+    """The scenario's drive, constructed, for a robot of `dof` joints."""
+    name = scenario.plant.drive
+    drive = check(scenario)(scenario)
+    joints, limits = len(getattr(drive, "joints", ())), len(getattr(drive, "torque_limit", ()))
+    if joints != dof or limits != dof:
+        raise DriveError(f"drive {name} has {joints} joints and {limits} torque limits; the scenario's robot "
+                         f"{scenario.robot} has {dof} joints")
+    return drive
+
+
+def listing() -> list[dict[str, object]]:
+    """Every registered drive with what it can do, for `ctm drives`."""
+    rows = []
+    for name, ep in sorted(registered().items()):
+        try:
+            cls = drive_class(name)
+        except DriveError as err:
+            rows.append({"name": name, "target": ep.value, "error": str(err)})
+            continue
+        doc = (getattr(cls, "description", "") or cls.__doc__ or "").strip().splitlines()
+        rows.append({"name": name, "target": ep.value, **capabilities(cls), "description": doc[0] if doc else ""})
+    return rows

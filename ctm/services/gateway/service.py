@@ -1,0 +1,268 @@
+"""The plant process: the gateway runtime, with any drive behind it (`ctm serve plant`).
+
+It owns the loop and calls the drive (see common/drive.py for what it guarantees a drive).
+
+Lockstep (drives that can step) makes the calls of `run_inproc`, in its order: observe, publish
+State k, wait for Torque k, apply it through the DelayLine. MessagePack carries float64 exactly,
+so a lockstep run over Zenoh reproduces the in-process run bit for bit.
+
+Realtime ticks at absolute times t0 + kT on the wall clock (`wait_until`: sleep, then spin the
+last 0.2 ms; no drift however long the run), or at the drive's own cycles where it has a clock.
+At tick k it reads the drive, takes the newest Torque of seq k − 1 that has arrived (or passes
+None, so that the gateway holds the last torque and counts a miss), publishes State k and passes
+the torque to the drive. The round trip of tick k (State k published → Torque k received, stamped
+in the Zenoh callback) goes into State k + 1.
+
+A drive method that raises ends the run: the runtime publishes an `aborted` Event naming the
+drive, the method and the error, asks the drive once more to hold, closes it and exits 1. A run
+that ends otherwise before its last tick (a peer or the link lost, a signal) leaves the drive
+held too, before it is closed.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import zenoh
+
+from ctm.common.drive import Drive, DriveFault, Reading
+from ctm.common.keys import rearm_key
+from ctm.common.loop import DelayLine, PlantSide
+from ctm.common.messages import CODECS, TICK_KINDS, State, Torque, Truth
+from ctm.common.scenario import Scenario
+from ctm.common.setup import robot_of
+from ctm.runtime.clock import wait_until
+from ctm.runtime.scheduling import tighten_timer_slack
+from ctm.runtime.transport import Node, PeerError, Stopped, decode, open_node
+from ctm.services.gateway.drives import open_drive
+
+PROGRESS_S = 0.5
+# A Torque's arrival is stamped by the Zenoh callback, which needs the GIL: make the loop's
+# computing hand it over within 0.1 ms instead of Python's default 5 ms.
+SWITCH_S = 1e-4
+FINISH_TIMEOUT_S = 30.0  # how long the plant waits for the recorder to finalise the log
+
+
+class Supervised:
+    """The drive, with every exception of its methods turned into a DriveFault that names it."""
+
+    def __init__(self, drive: Drive, name: str) -> None:
+        self.drive, self.name = drive, name
+        self.joints, self.torque_limit = drive.joints, drive.torque_limit
+        self.latency, self.has_truth, self.owns_clock = drive.latency, drive.has_truth, drive.owns_clock
+
+    def _call(self, method: str, *args):
+        try:
+            return getattr(self.drive, method)(*args)
+        except Exception as err:  # whatever the drive raises stops the run, cleanly and named
+            raise DriveFault(f"drive {self.name}: {method}() raised {type(err).__name__}: {err}") from err
+
+    def enable(self) -> None:
+        self._call("enable")
+
+    def read(self) -> Reading:
+        return self._call("read")
+
+    def write(self, tau) -> None:
+        self._call("write", tau)
+
+    def hold(self):
+        return self._call("hold")
+
+    def ground_truth(self):
+        return self._call("ground_truth")
+
+    def close(self) -> None:
+        self._call("close")
+
+
+class Outputs:
+    """The plant's publishers and encoders, made once."""
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        self._state = node.publisher("state")
+        self._truth = node.publisher("truth")
+        self._encode_state = CODECS["state"].encode
+        self._encode_truth = CODECS["truth"].encode
+
+    def state(self, state: State) -> int:
+        """Publish `state`; returns when it left (perf_counter ns), the start of its round trip."""
+        payload = self._encode_state(state)
+        sent = time.perf_counter_ns()
+        self._state.put(payload)
+        return sent
+
+    def truth(self, t: float, seq: int, truth: Truth | None, events: list[tuple[str, str]]) -> None:
+        if truth is not None:
+            self._truth.put(self._encode_truth(truth))
+        self.events(t, seq, events)
+
+    def events(self, t: float, seq: int, events: list[tuple[str, str]]) -> None:
+        for kind, detail in events:
+            self.node.event(t, kind, detail, seq)
+
+
+class Progress:
+    """A `progress <tick> <ticks>` line on stdout every PROGRESS_S, which the launcher shows as a bar."""
+
+    def __init__(self, steps: int, enabled: bool) -> None:
+        self.steps = steps
+        self.due = 0.0 if enabled else float("inf")
+
+    def __call__(self, k: int) -> None:
+        now = time.monotonic()
+        if now >= self.due:
+            try:
+                print(f"progress {k} {self.steps}", flush=True)
+            except OSError:  # whoever read the lines is gone: the run goes on without them
+                sys.stdout = open(os.devnull, "w")
+                self.due = float("inf")
+                return
+            self.due = now + PROGRESS_S
+
+
+def rearm(query: zenoh.Query, plant: PlantSide, out: Outputs) -> None:
+    """Answer `ctm arm`: enable the drive and leave the safe state if the gateway is in it, and say what was done."""
+    if plant.gateway is not None and plant.gateway.safe:
+        plant.drive.enable()
+        plant.gateway.rearm()
+        out.events(plant.t, plant.k, [("rearmed", f"re-armed at tick {plant.k}")])
+        query.reply(query.key_expr, f"re-armed at tick {plant.k}".encode())
+    else:
+        query.reply_err(f"not in the safe state (tick {plant.k}): nothing to re-arm".encode())
+
+
+def torque_for(node: Node, plant: PlantSide, out: Outputs, seq: int, timeout: float) -> Torque:
+    """Lockstep: Torque `seq`. Anything else that arrives meanwhile is rejected and reported."""
+    while True:
+        item = node.next(timeout)
+        if item is None:
+            raise PeerError(f"no Torque {seq} from the controller of run {node.run} within {timeout:g} s")
+        if not item[3]:
+            out.events(plant.t, seq, plant.gateway.forged(f"a Torque while Torque {seq} was awaited"))
+            continue
+        torque, why = decode("torque", item[1])
+        if torque is not None and torque.seq != seq:
+            why = f"Torque {torque.seq} while Torque {seq} was awaited"
+        if not why:
+            return torque
+        out.events(plant.t, seq, [plant.gateway.reject(why)])
+
+
+def run_lockstep(node: Node, plant: PlantSide, out: Outputs, progress: Progress, timeout: float) -> dict[str, int]:
+    line = DelayLine(plant.delay)
+    while not plant.done:
+        state = plant.observe()
+        out.state(state)
+        torque = torque_for(node, plant, out, state.seq, timeout)
+        t, seq = plant.t, plant.k
+        truth, events = plant.apply(line.push(torque))
+        out.truth(t, seq, truth, events)
+        progress(plant.k)
+    return {}
+
+
+def due_torque(node: Node, plant: PlantSide, out: Outputs, due: int) -> tuple[Torque | None, int, int]:
+    """Realtime: of everything that arrived since the last tick, the newest Torque of seq `due`, its
+    arrival time, and how many Torques came too late to be used."""
+    chosen, received, late = None, 0, 0
+    while (item := node.next(0)) is not None:
+        if not item[3]:  # not from the run's controller: neither applied nor allowed to displace its Torque
+            out.events(plant.t, plant.k, plant.gateway.forged(f"a Torque at tick {plant.k}"))
+            continue
+        torque, why = decode("torque", item[1])
+        if torque is None:
+            out.events(plant.t, plant.k, [plant.gateway.reject(why)])
+        elif torque.seq == due:
+            chosen, received = torque, item[2]
+        elif torque.seq < due:
+            late += 1
+        else:
+            out.events(plant.t, plant.k, [plant.gateway.reject(f"Torque {torque.seq} ahead of tick {plant.k}")])
+    return chosen, received, late
+
+
+def run_realtime(node: Node, plant: PlantSide, out: Outputs, progress: Progress, start: int) -> dict[str, int]:
+    """The ticks on the wall clock from `start` (perf_counter ns), or on the drive's own. Returns how
+    many Torques arrived too late (`late`) and how many ticks the plant itself started more than
+    half a period late (`overrun`: it lost the clock)."""
+    period = round(plant.scenario.period * 1e9)
+    own_clock = plant.drive.owns_clock
+    sent, late, overrun = 0, 0, 0
+    while not plant.done:
+        if not own_clock:
+            overrun += wait_until(start + plant.k * period) > period // 2
+        plant.sample()
+        torque, received, stale = due_torque(node, plant, out, plant.k - 1)
+        late += stale
+        rtt_us = None if torque is None else (received - sent) / 1e3  # `sent`: State k − 1
+        sent = out.state(plant.state(rtt_us))
+        t, seq = plant.t, plant.k
+        truth, events = plant.apply(torque)
+        out.truth(t, seq, truth, events)
+        progress(plant.k)
+    return {"late": late, "overrun": overrun}
+
+
+def leave_after_the_recorder(node: Node) -> None:
+    """Wait until the recorder has finalised the log (it leaves then), so that it gets the closing
+    Event: the removal of this plant's token can overtake the Event on the way, and a recorder
+    that saw its plant go first would finalise without it (seen, after a killed controller). A
+    signal that stopped the run is not held against the wait; a second one cuts it short."""
+    node.required, node.stopping = frozenset(), False
+    if not node.wait_gone("recorder", FINISH_TIMEOUT_S):
+        print(f"plant: the recorder of run {node.run} did not finish within {FINISH_TIMEOUT_S:g} s", file=sys.stderr)
+
+
+def serve(node: Node, plant: PlantSide, out: Outputs, progress: Progress, peer_timeout: float) -> None:
+    """The run: the drive enabled, the start Event, the ticks, the closing Event."""
+    scenario = plant.scenario
+    channels = [kind for kind in TICK_KINDS if kind != "truth" or plant.drive.has_truth]
+    realtime = scenario.clock.mode == "realtime"
+    if realtime:
+        sys.setswitchinterval(SWITCH_S)
+        tighten_timer_slack()
+    try:
+        plant.drive.enable()  # in here: a drive that cannot start (a servo off the bus) aborts the run, named
+        start = time.perf_counter_ns() + round(scenario.period * 1e9)  # tick 0, a period from now
+        wall = start + time.time_ns() - time.perf_counter_ns()
+        node.event(0.0, "start", f"{plant.steps} ticks, {scenario.clock.mode}", 0, wall_ns=wall, channels=channels)
+        loop = (run_realtime(node, plant, out, progress, start) if realtime
+                else run_lockstep(node, plant, out, progress, peer_timeout))
+    except (PeerError, Stopped, DriveFault) as err:
+        try_to_hold(plant.drive)  # whatever ended the run, the arm is left in the drive's safe state
+        node.event(plant.t, "aborted", str(err) or "stopped by a signal", plant.k, counts=plant.final_counts())
+        leave_after_the_recorder(node)
+        raise
+    node.event(plant.t, "end", f"{plant.k} ticks", plant.k, counts=plant.final_counts(**loop))
+    leave_after_the_recorder(node)
+
+
+def main(scenario: Scenario, config: zenoh.Config, run: str, key: bytes, peer_timeout: float = 10.0,
+         progress: bool = False) -> None:
+    """Serve one run as its plant, with the scenario's drive. `peer_timeout` bounds the wait for the
+    controller and the recorder at the start and, in lockstep, for each Torque."""
+    nominal = robot_of(scenario)
+    drive = Supervised(open_drive(scenario, nominal.dof), scenario.plant.drive)
+    plant = PlantSide(scenario, drive, nominal)
+    try:
+        with open_node("plant", run, scenario.clock.mode, config, key, scenario) as node:
+            node.subscribe(node.keys["torque"])
+            out = Outputs(node)
+            node.answer(rearm_key(run), lambda query: rearm(query, plant, out))
+            node.announce()
+            node.wait_for(("controller", "recorder"), peer_timeout)
+            node.required = frozenset({"controller", "recorder"})
+            serve(node, plant, out, Progress(plant.steps, progress), peer_timeout)
+    finally:
+        drive.close()
+
+
+def try_to_hold(drive: Supervised) -> None:
+    try:
+        drive.hold()
+    except DriveFault as err:
+        print(f"plant: {err}", file=sys.stderr)

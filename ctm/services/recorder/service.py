@@ -1,0 +1,176 @@
+"""The recorder process: everything under `ctm/<run>/**` into one MCAP, through LogWriter.
+
+It announces itself only once it sees the plant and the controller, that is once it has a link
+to each (peers do not forward for each other), so the plant's tick 0 finds it subscribed to
+both. It finalises the log when the plant's end (or abort) Event has come and every message of
+the announced ticks is in, on every channel the plant's start Event announced (no Truth from a
+drive without ground truth), or GRACE_S after that Event; on
+SIGTERM or SIGINT too, once it has written what had already arrived. A message it cannot
+decode, or one with a NaN that the JSON log cannot carry, goes into the log as an Event
+instead: never a crash, never a log that cannot be read. Beside the run's messages it writes
+the viewers' (ctm.runtime.views): the arm's frames and links for the 3D panel, the Events as log lines.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import Counter
+from pathlib import Path
+
+import msgspec
+import zenoh
+
+from ctm.common.keys import run_wildcard
+from ctm.common.messages import CODECS, TICK_KINDS, Event
+from ctm.common.scenario import Scenario
+from ctm.runtime.live import LiveView
+from ctm.runtime.log import LogWriter
+from ctm.runtime.views import Views
+from ctm.runtime.transport import Node, PeerError, Received, Stopped, decode, non_finite_field, open_node
+
+GRACE_S = 2.0
+# In realtime the recorder is off the loop's path (its data may be dropped): on a small machine, let
+# the plant and the controller have the CPU first, for fewer deadline misses.
+NICENESS = 10
+
+
+def loggable(kind: str, payload: bytes) -> tuple[str, msgspec.Struct]:
+    """What to log for one arrival: the message, or an Event that says why it cannot be logged."""
+    message, why = decode(kind, payload) if kind in CODECS else (None, f"message on unknown key {kind}")
+    if message is not None and (field := non_finite_field(message)):
+        why = f"{kind} with a non-finite {field}, which JSON cannot carry: not logged"
+    return ("event", Event(t=0.0, source="recorder", kind="rejected", detail=why)) if why else (kind, message)
+
+
+class Recording:
+    """Writes arrivals to the log (and the live view); knows when the run is over and complete.
+
+    Log time is the run's own time: the wall-clock time of tick 0 (the plant's start Event) plus
+    each message's `t`, so that every message of a tick shares one time and the viewer's timeline
+    spans the run; publish time is when the message arrived. What arrives before the start Event
+    waits for it."""
+
+    def __init__(self, writer: LogWriter, live: LiveView | None) -> None:
+        self.writer, self.live = writer, live
+        self.to_wall = time.time_ns() - time.perf_counter_ns()  # arrivals are stamped on the monotonic clock
+        self.tick0: int | None = None  # wall-clock ns of tick 0, from the plant's start Event
+        self.waiting: list[tuple[str, msgspec.Struct, int]] = []  # (kind, message, arrival) before it
+        self.closing: Event | None = None  # the plant's end or aborted Event
+        self.finish_by = float("inf")  # GRACE_S after it
+        self.channels = TICK_KINDS  # what the plant's start Event announces (a drive without truth has none)
+        self.forged: Counter[str] = Counter()
+
+    def write(self, item: Received) -> None:
+        kind, payload, received, authentic = item
+        if not authentic:
+            self._forged(kind, received)
+            return
+        kind, message = loggable(kind, payload)
+        if kind == "event" and message.source == "plant":
+            self._plant_event(message)
+        if self.tick0 is None:
+            self.waiting.append((kind, message, received))
+            return
+        self._log(kind, message, received)
+        if self.waiting:
+            for waiting in self.waiting:
+                self._log(*waiting)
+            self.waiting.clear()
+
+    def _plant_event(self, event: Event) -> None:
+        if event.kind == "start":
+            self.tick0 = event.wall_ns or None
+            self.channels = tuple(event.channels) or TICK_KINDS
+        elif event.kind in ("end", "aborted"):
+            self.closing, self.finish_by = event, time.monotonic() + GRACE_S
+
+    def _forged(self, kind: str, received: int) -> None:
+        """A message without the run's authenticator: not logged as the run's, counted, said once."""
+        self.forged[kind] += 1
+        if self.forged[kind] == 1:
+            self.write_own(Event(t=0.0, source="recorder", kind="forged", detail=f"a message on {kind} without "
+                                 "the run's authenticator: not logged (any more are counted)"), received)
+
+    def write_own(self, event: Event, received: int | None = None) -> None:
+        """An Event of the recorder's own, logged at its arrival (default: now)."""
+        self._log("event", event, time.perf_counter_ns() if received is None else received)
+
+    def _log(self, kind: str, message: msgspec.Struct, received: int) -> None:
+        arrival = received + self.to_wall
+        own = kind == "event" and message.source == "recorder"
+        log_time = arrival if self.tick0 is None or own else self.tick0 + round(message.t * 1e9)
+        written = self.writer.write(kind, message, log_time, arrival)
+        if self.live is not None:
+            for topic, data in written:
+                self.live.log(topic, data, log_time)
+
+    def close(self) -> None:
+        """Log what still waits for a start Event that never came (at its arrival time), and the
+        count of forged messages."""
+        self.tick0 = None
+        for waiting in self.waiting:
+            self._log(*waiting)
+        self.waiting.clear()
+        if self.forged:
+            counted = ", ".join(f"{n} {kind}" for kind, n in sorted(self.forged.items()))
+            self.write_own(Event(t=0.0, source="recorder", kind="forged",
+                                 detail=f"not logged, without the run's authenticator: {counted}"))
+
+    def time_left(self) -> float | None:
+        """How long to wait for the next message: without a closing Event, as long as it takes."""
+        return None if self.closing is None else max(0.0, self.finish_by - time.monotonic())
+
+    def finished(self) -> bool:
+        """Every tick the closing Event announced is in, or the grace time is over."""
+        return self.closing is not None and (
+            time.monotonic() >= self.finish_by
+            or all(self.writer.counts[kind] >= self.closing.seq for kind in self.channels))
+
+
+def record(node: Node, writer: LogWriter, live: LiveView | None = None) -> Event:
+    """Write messages (and show them live) until the run is over and complete; returns the
+    plant's closing Event. Stopped or left, it first writes what had already arrived."""
+    recording = Recording(writer, live)
+    try:
+        while not recording.finished():
+            item = node.next(recording.time_left())
+            if item is None:
+                continue
+            recording.write(item)
+            if recording.closing is not None:
+                node.required = frozenset()  # the plant may leave now
+    except (Stopped, PeerError) as err:  # a signal, or the plant gone: what had arrived is still the run's
+        for item in node.received():
+            recording.write(item)
+        if recording.closing is None:  # say in the log why it ends here
+            why = str(err) or "stopped by a signal"
+            recording.write_own(Event(t=0.0, source="recorder", kind="aborted", detail=why))
+        raise
+    finally:
+        recording.close()
+    return recording.closing
+
+
+def main(scenario: Scenario, config: zenoh.Config, run: str, out: Path, key: bytes, peer_timeout: float = 10.0,
+         live_port: int | None = None) -> None:
+    """Record one run into `out` (an .mcap path); with `live_port`, serve it to Foxglove as it goes."""
+    if scenario.clock.mode == "realtime":  # in lockstep it paces the loop (its links block when it lags): no nice
+        os.nice(NICENESS)
+    live = None if live_port is None else LiveView(live_port)
+    try:
+        with open_node("recorder", run, scenario.clock.mode, config, key, scenario) as node:
+            node.subscribe(run_wildcard(run))
+            node.wait_for(("plant", "controller"), peer_timeout)
+            node.required = frozenset({"plant"})
+            writer = LogWriter(out, scenario, run, views=Views(scenario))
+            try:
+                node.announce()
+                closing = record(node, writer, live)
+            finally:
+                writer.close()
+    finally:
+        if live is not None:
+            live.close()
+    if closing.kind == "aborted":
+        raise PeerError(f"the plant aborted run {run}: {closing.detail} (log finalised: {out})")

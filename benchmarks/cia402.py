@@ -108,13 +108,15 @@ def percentiles(samples_ns: list[int]) -> dict[str, float]:
 
 
 def run(drive: str, sets: list[str], out: Path) -> dict:
+    from ctm.common.result import as_dict
     from ctm.common.scenario import load_scenario
     from ctm.apps.launch import run_distributed
 
-    result = run_distributed(load_scenario("paper-2link", ["clock.mode=realtime", f"plant.drive={drive}", *sets]),
-                             out, progress=False)
-    return {key: result[key] for key in ("steps", "deadline_misses", "rtt_us", "steady_state_error")} | {
-        "overrun": result["gateway"].get("overrun", 0), "watchdog": result["gateway"].get("watchdog", 0)}
+    result = as_dict(run_distributed(load_scenario("paper-2link", ["clock.mode=realtime", f"plant.drive={drive}", *sets]),
+                                     out, progress=False))
+    counts = result["gateway"]
+    return {key: result.get(key) for key in ("steps", "rtt_us", "steady_state_error")} | {
+        "deadline_misses": counts["missed"], "overrun": counts["overrun"], "watchdog": counts["watchdog"]}
 
 
 def measure(rate: float, seconds: float, out: Path) -> dict:

@@ -22,6 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the hosts are the tests'
 
 from ctm.common.metrics import evaluate  # noqa: E402
+from ctm.common.result import RunResult  # noqa: E402
 from ctm.common.scenario import load_scenario, to_json  # noqa: E402
 from ctm.runtime.log import read_log  # noqa: E402
 from ctm.runtime.runkey import write_key  # noqa: E402
@@ -52,10 +53,10 @@ def by_hand(net: Star, root: Path, spec: Path, run: str) -> dict:
     return evaluate(log.trace, complete=log.complete)
 
 
-def line(way: str, round_: int, result: dict, seconds: float) -> str:
-    rtt = result["rtt_us"]
-    return (f"{way:8} round {round_}: {result['deadline_misses']:5} of {result['steps']} deadlines missed, round trip "
-            f"p50/p99/max {rtt['p50']:.0f}/{rtt['p99']:.0f}/{rtt['max']:.0f} µs, wall {seconds:.1f} s")
+def line(way: str, round_: int, result: RunResult, seconds: float) -> str:
+    rtt = result.rtt_us
+    return (f"{way:8} round {round_}: {result.gateway.missed:5} of {result.steps} deadlines missed, round trip "
+            f"p50/p99/max {rtt.p50:.0f}/{rtt.p99:.0f}/{rtt.max:.0f} µs, wall {seconds:.1f} s")
 
 
 def main() -> None:

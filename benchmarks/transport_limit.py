@@ -23,6 +23,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from ctm.common.result import as_dict
 from ctm.common.scenario import load_scenario
 from ctm.apps.launch import run_distributed
 from ctm.runtime.scheduling import RT_PRIORITY
@@ -44,9 +45,9 @@ def loop_against(rows: list[dict], scenario_name: str, seconds: float, out: Path
     run = run_distributed(scenario, out, rt_priority=rt_priority)
     smallest = min(r["payload_bytes"] for r in rows)
     baseline = next(r for r in rows if r["rate_hz"] == scenario.clock.rate and r["payload_bytes"] == smallest)
-    return {"scenario": scenario_name, "ticks": run["steps"], "deadline_misses": run["deadline_misses"],
-            "rtt_us": run["rtt_us"], "baseline": baseline,
-            "ratio": {q: run["rtt_us"][q] / baseline["rtt_us"][q] for q in ("p50", "p99", "max")}}
+    rtt = as_dict(run.rtt_us)
+    return {"scenario": scenario_name, "ticks": run.steps, "deadline_misses": run.gateway.missed, "rtt_us": rtt,
+            "baseline": baseline, "ratio": {q: rtt[q] / baseline["rtt_us"][q] for q in ("p50", "p99", "max")}}
 
 
 def table(rows: list[dict]) -> Table:

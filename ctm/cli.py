@@ -7,37 +7,28 @@ import math
 import time
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import msgspec
 import typer
-from rich.console import Console
 from rich.markup import escape
 
-from ctm.common.scenario import ScenarioError, builtin_names, load_scenario
+from ctm.common.scenario import METHODS, ScenarioError, builtin_names, load_scenario
+from ctm.runtime.output import console, err_console, fail
 from ctm.services.serve import ConfigOpt, ConnectOpt, ListenOpt, serve
 from ctm.services.cia402.command import emulate as emulate_cia402
 
+if TYPE_CHECKING:
+    from ctm.common.result import RunResult
+
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
-console = Console()
-err_console = Console(stderr=True, soft_wrap=True)  # one line per message, never wrapped
 app.add_typer(serve, name="serve")
 emulate = typer.Typer(no_args_is_help=True, add_completion=False, help="Emulated hardware for a drive to run against.")
 app.add_typer(emulate, name="emulate")
 emulate.command("cia402")(emulate_cia402)
 
 
-class MethodName(str, Enum):
-    CV = "CV"
-    FD = "FD"
-    OB = "OB"
-    CDL = "CDL"
-    PM = "PM"
-
-
-def fail(message: str, code: int = 2) -> None:
-    err_console.print(f"[red]error:[/red] {message}", highlight=False)
-    raise typer.Exit(code)
+MethodName = Enum("MethodName", {name: name for name in METHODS}, type=str)  # --method's choices
 
 
 def scenario_from_cli(name: str, method: MethodName | None, overrides: list[str] | None, mode: str | None = None,
@@ -153,6 +144,7 @@ def run(
     from ctm.common.metrics import evaluate
     from ctm.apps.inproc import run_inproc
     from ctm.apps.launch import LaunchError, OutputError, run_distributed
+    from ctm.apps.tables import show
 
     if inproc and live is not None:
         fail("--live shows a distributed run; drop --inproc")
@@ -178,10 +170,10 @@ def run(
         fail(str(err))
     except LaunchError as err:
         fail(str(err), code=1)
-    if "failure" in result:
-        err_console.print(f"[yellow]the run did not end cleanly:[/yellow]\n{escape(result['failure'])}", highlight=False)
+    if result.failure:
+        err_console.print(f"[yellow]the run did not end cleanly:[/yellow]\n{escape(result.failure)}", highlight=False)
     show(result, as_json)
-    raise typer.Exit(128 + result["signal"] if "signal" in result else 0 if result["outcome"] == "ok" else 3)
+    raise typer.Exit(128 + result.signal if result.signal else 0 if result.outcome == "ok" else 3)
 
 
 def zenoh_options(connect: list[str] | None, listen: list[str] | None, config: Path | None):
@@ -197,7 +189,7 @@ def zenoh_options(connect: list[str] | None, listen: list[str] | None, config: P
 
 
 def placed_run(chosen, wanted: dict[str, str], out: Path, connect: list[str] | None, listen: list[str] | None,
-               config: Path | None, progress: bool, rt_priority: int | None) -> dict:
+               config: Path | None, progress: bool, rt_priority: int | None) -> RunResult:
     from ctm.apps.placement import run_placed
 
     return run_placed(chosen, wanted, out, zenoh_options(connect, listen, config), progress=progress,
@@ -239,24 +231,6 @@ def agents(
                       " ".join(agent.services) or "-")
     console.print(table)
 
-
-def show(result: dict, as_json: bool) -> None:
-    from ctm.apps.tables import metrics_table, outcome_line, timing_line
-
-    if as_json:
-        print(json.dumps(result))
-        return
-    console.print(metrics_table(result))
-    for key, why in result.get("absent", {}).items():
-        console.print(f"{key.replace('_', ' ')}: absent, {why}", highlight=False, soft_wrap=True)
-    if result.get("mode") == "realtime" or result.get("deadline_misses"):
-        console.print(timing_line(result))
-    console.print(outcome_line(result), highlight=False, soft_wrap=True)
-    if result.get("placement"):
-        console.print("placed: " + ", ".join(f"{service} on {agent}" for service, agent in result["placement"].items()),
-                      highlight=False, soft_wrap=True)
-    if result.get("mcap"):
-        console.print(f"log: {result['mcap']}", highlight=False, soft_wrap=True)
 
 
 @app.command()
@@ -328,22 +302,24 @@ def key(out: Annotated[Path, typer.Option(help="the key file to write (readable 
 
 @app.command()
 def schema(
-    out: Annotated[Optional[Path], typer.Option(help="write one <Name>.json per message here")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="write one <Name>.json per message, and RunResult.json, here")] = None,
 ) -> None:
-    """Print the JSON Schemas of the wire messages (for gateways written without Python)."""
+    """Print the JSON Schemas of the wire messages (for gateways written without Python) and of a
+    run's result (what `ctm run --json` and `ctm evaluate --json` print)."""
+    from ctm.common import result
     from ctm.common.messages import SCHEMA_HASH, all_schemas
 
     schemas = all_schemas()
     if out is None:
-        print(json.dumps({"schema_hash": SCHEMA_HASH, "messages": schemas}, indent=2))
+        print(json.dumps({"schema_hash": SCHEMA_HASH, "messages": schemas, "result": result.schema()}, indent=2))
         return
     out.mkdir(parents=True, exist_ok=True)
-    for name, body in schemas.items():
+    for name, body in {**schemas, "RunResult": result.schema()}.items():
         (out / f"{name}.json").write_text(json.dumps(body, indent=2))
-    console.print(f"wrote {len(schemas)} schemas to {out} (schema hash {SCHEMA_HASH})")
+    console.print(f"wrote {len(schemas) + 1} schemas to {out} (schema hash {SCHEMA_HASH})")
 
 
-# Logs, reports, the paper's reproduction and campaigns (issue 4).
+# Logs, reports, the paper's reproduction and campaigns.
 from ctm.apps import bench as _bench, campaign as _campaign, evaluate as _evaluate, layout as _layout  # noqa: E402
 from ctm.apps import report as _report, reproduce as _reproduce  # noqa: E402
 
@@ -354,7 +330,7 @@ app.command("reproduce")(_reproduce.command)
 app.command("bench")(_bench.command)
 app.command("layout")(_layout.command)
 
-# One agent per machine, which starts the services of placed runs there (issue 8).
+# One agent per machine, which starts the services of placed runs there.
 from ctm.apps import agent as _agent  # noqa: E402
 
 app.command("agent")(_agent.command)

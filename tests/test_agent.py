@@ -31,6 +31,7 @@ from ctm.common.agents import (AgentInfo, Fetch, PlacementError, Start, Stop, de
 from ctm.common.keys import agent_key, agent_log_key
 from ctm.common.messages import SCHEMA_HASH
 from ctm.common.metrics import evaluate
+from ctm.common.result import as_dict
 from ctm.common.scenario import ScenarioError, load_scenario, to_json
 from ctm.apps.inproc import run_inproc
 from ctm.apps.launch import free_port
@@ -163,7 +164,7 @@ def test_agents_are_listed_and_a_placed_run_equals_the_inprocess_run_with_its_lo
     assert run.returncode == 0, run.stderr
     result = json.loads(run.stdout)
     scenario = load_scenario("paper-2link", ["duration=1", "control.method=PM"])
-    assert_metrics_equal(result, evaluate(run_inproc(scenario)))
+    assert_metrics_equal(result, as_dict(evaluate(run_inproc(scenario))))
     assert result["placement"] == {"plant": "a", "controller": "b", "recorder": "c"}
     assert set(result["rss_mb"]) == {"plant", "controller", "recorder"}  # as each agent measured its service
     log = read_log(Path(result["mcap"]))
@@ -262,7 +263,7 @@ def test_ctm_bench_on_agents_measures_the_deployments_loop_and_each_services_mem
     assert loop["placement"] == {"plant": "a", "controller": "b", "recorder": "c"}
     # The figures are the machine's (two cores, shared): what must hold is that the placed loop ran to
     # its end, counted what it missed, and came with its baseline and each service's memory.
-    assert loop["steps"] == 1000 and loop["outcome"] != "aborted" and 0 <= loop["deadline_misses"] <= 1000
+    assert loop["steps"] == 1000 and loop["outcome"] != "aborted" and 0 <= loop["gateway"]["missed"] <= 1000
     assert set(loop["rss_mb"]) == {"plant", "controller", "recorder"} and all(mb > 10 for mb in loop["rss_mb"].values())
     assert loop["rtt_us"]["p50"] > 0 and loop["baseline_rtt_us"]["p50"] > 0 and "misses" in loop["verdict"]
 

@@ -112,9 +112,9 @@ def test_a_placed_realtime_run_across_hosts_counts_its_misses_and_brings_its_log
     log = read_log(Path(result["mcap"]))
     end = next(e for e in log.events if e["kind"] == "end")
     assert Path(result["mcap"]).parent == out and log.complete and end["seq"] == 10_000
-    assert result["deadline_misses"] == end["counts"]["missed"]
+    assert result["gateway"]["missed"] == end["counts"]["missed"]
     assert (result["outcome"] == "safe-state") == (end["counts"].get("watchdog", 0) > 0)
-    print(f"placed realtime paper-panda6: {result['deadline_misses']} of 10000 deadlines missed, round trip "
+    print(f"placed realtime paper-panda6: {result['gateway']['missed']} of 10000 deadlines missed, round trip "
           f"p50/p99/max {result['rtt_us']['p50']:.0f}/{result['rtt_us']['p99']:.0f}/{result['rtt_us']['max']:.0f} µs")
 
 

@@ -17,6 +17,7 @@ from ctm.common.agents import AgentInfo, Start, decode, encode
 from ctm.common.keys import agent_key, launcher_token
 from ctm.common.messages import SCHEMA_HASH
 from ctm.common.metrics import evaluate
+from ctm.common.result import as_dict
 from ctm.common.scenario import load_scenario, to_json
 from ctm.apps.inproc import run_inproc
 from ctm.apps.launch import free_port
@@ -58,7 +59,7 @@ def test_only_the_operators_certificate_may_ask_an_agent_to_start_anything(tmp_p
         out = subprocess.run(placed_run(endpoint, tmp_path / "runs", "plant=lab,controller=lab,recorder=lab",
                                         "duration=0.5", config=operator), capture_output=True, text=True, timeout=300)
         assert out.returncode == 0, out.stderr + (root / "lab.log").read_text()
-        assert_metrics_equal(json.loads(out.stdout), evaluate(run_inproc(scenario)))
+        assert_metrics_equal(json.loads(out.stdout), as_dict(evaluate(run_inproc(scenario))))
     finally:
         terminate([lab, router])
     assert none_left(root, 10) == [] and serving(root) == []

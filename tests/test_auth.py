@@ -11,6 +11,7 @@ import pytest
 
 from ctm.common.auth import RunKeyError, authentic, new_key, parse_key, tag
 from ctm.common.scenario import load_scenario
+from ctm.common.result import as_dict
 from ctm.apps.launch import free_port, run_distributed
 from ctm.runtime.log import read_log
 from ctm.runtime.runkey import read_key, write_key
@@ -46,7 +47,7 @@ def realtime_run(tmp_path: Path, forger: bool) -> tuple[dict, int]:
     attack = subprocess.Popen([sys.executable, str(TESTS / "forger.py"), endpoint, RUN], stdout=subprocess.PIPE,
                               text=True) if forger else None
     try:
-        result = run_distributed(scenario, tmp_path, progress=False, run_id=RUN, endpoint=endpoint)
+        result = as_dict(run_distributed(scenario, tmp_path, progress=False, run_id=RUN, endpoint=endpoint))
     finally:
         if attack is not None:
             attack.terminate()

@@ -32,8 +32,8 @@ def test_core_times_both_sides_against_the_bare_library_calls_of_a_tick() -> Non
 def test_loop_and_lockstep_run_over_zenoh_to_their_end_beside_their_baselines() -> None:
     results = bench("--part", "loop", "--part", "lockstep", "--seconds", "1")
     loop, lockstep = results["loop"], results["lockstep"]
-    assert loop["steps"] == 1000 and loop["outcome"] != "aborted" and 0 <= loop["deadline_misses"] <= 1000
-    assert loop["max_consecutive_misses"] <= loop["deadline_misses"]
+    assert loop["steps"] == 1000 and loop["outcome"] != "aborted" and 0 <= loop["gateway"]["missed"] <= 1000
+    assert loop["gateway"]["max_consecutive_misses"] <= loop["gateway"]["missed"]
     assert loop["rtt_us"]["p50"] > 0 and loop["baseline_rtt_us"]["p50"] > 0
     assert set(loop["rss_mb"]) == {"plant", "controller", "recorder"}
     assert lockstep["ticks_per_s"] > 0 and lockstep["bound_ticks_per_s"] > 0

@@ -14,6 +14,8 @@ from ctm.common.scenario import load_scenario
 from ctm.apps.campaign import record_inproc
 from ctm.cli import app
 from ctm.apps.evaluate import metric_tables
+from ctm.common.result import GatewayCounts, RoundTrip
+from results import a_result
 
 SHORT = ["duration=0.3", "steady_window=0.1"]
 
@@ -108,8 +110,10 @@ def test_several_logs_give_one_table_per_metric_with_a_row_per_run(log: Path, tm
 
 
 def test_realtime_runs_get_a_timing_table() -> None:
-    base = {"method": "PM", "rms_tracking_error": [0.1], "rms_torque": [1.0], "deadline_misses": 0}
-    realtime = base | {"mode": "realtime", "deadline_misses": 3, "rtt_us": {"p50": 101.4, "p99": 480.6, "max": 2000.0}}
-    tables = metric_tables([base | {"mode": "lockstep"}, realtime], ["lock", "rt"])
+    base = {"rms_tracking_error": [0.1], "steady_state_error": None, "max_tracking_error": None, "rms_torque": [1.0]}
+    lockstep = a_result(**base)
+    realtime = a_result(**base, mode="realtime", gateway=GatewayCounts(missed=3),
+                        rtt_us=RoundTrip(p50=101.4, p99=480.6, max=2000.0))
+    tables = metric_tables([lockstep, realtime], ["lock", "rt"])
     assert [t[0] for t in tables] == ["RMS tracking error [rad]", "RMS torque [N·m]", "timing"]
     assert tables[-1][2] == [["lock", "PM", "0", "—", "—", "—"], ["rt", "PM", "3", "101", "481", "2000"]]

@@ -54,7 +54,7 @@ def test_paper_panda6_pm_has_the_lowest_tracking_errors_on_every_joint():
 def test_every_method_tracks_the_reference(method):
     result = evaluate(run_inproc(load_scenario("paper-2link", [f"control.method={method}", "disturbance.kind=none",
                                                                "initial.observer=measured", "duration=3"])))
-    assert max(result["steady_state_error"]) < 0.01
+    assert max(result.steady_state_error) < 0.01
 
 
 def test_runs_are_deterministic():
@@ -68,5 +68,5 @@ def test_one_sample_delay_runs_and_costs_accuracy():
     base = ["duration=2", "disturbance.kind=none", "initial.observer=measured"]
     none = evaluate(run_inproc(load_scenario("paper-2link", base)))
     late = evaluate(run_inproc(load_scenario("paper-2link", base + ["clock.delay=1"])))
-    assert max(late["rms_tracking_error"]) < 0.05
-    assert late["rms_tracking_error"] != none["rms_tracking_error"]
+    assert max(late.rms_tracking_error) < 0.05
+    assert late.rms_tracking_error != none.rms_tracking_error

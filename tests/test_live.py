@@ -30,7 +30,7 @@ def test_a_foxglove_client_receives_the_runs_states_and_arm_live(tmp_path: Path)
     port = free_port()
     scenario = load_scenario("paper-2link", ["duration=4"])
     result: dict = {}
-    runner = threading.Thread(target=lambda: result.update(run_distributed(scenario, tmp_path, False, live=port)))
+    runner = threading.Thread(target=lambda: result.update(run=run_distributed(scenario, tmp_path, False, live=port)))
     runner.start()
     try:
         with connect_when_up(f"ws://127.0.0.1:{port}") as ws:
@@ -55,4 +55,4 @@ def test_a_foxglove_client_receives_the_runs_states_and_arm_live(tmp_path: Path)
             assert [t["child_frame_id"] for t in first["/tf/actual"]["transforms"]] == ["actual/joint1", "actual/joint2"]
     finally:
         runner.join(timeout=60)
-    assert result["steps"] == scenario.steps  # the live view costs the log nothing
+    assert result["run"].steps == scenario.steps  # the live view costs the log nothing

@@ -55,7 +55,7 @@ def test_a_paper_run_on_the_mujoco_plant_keeps_pm_ahead():
     base = ["plant.drive=mujoco", "duration=3"]
     pm = evaluate(run_inproc(load_scenario("paper-panda6", [*base, "control.method=PM"])))
     ob = evaluate(run_inproc(load_scenario("paper-panda6", [*base, "control.method=OB"])))
-    assert all(p < o for p, o in zip(pm["rms_tracking_error"], ob["rms_tracking_error"]))
+    assert all(p < o for p, o in zip(pm.rms_tracking_error, ob.rms_tracking_error))
 
 
 def test_unknown_robot_for_mujoco_is_named():

@@ -19,6 +19,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
+import msgspec
 import numpy as np
 import pytest
 import zenoh
@@ -27,6 +28,7 @@ from ctm.common.keys import rearm_key, scenario_key
 from ctm.apps.inproc import run_inproc
 from ctm.common.messages import CODECS, Torque
 from ctm.common.metrics import evaluate
+from ctm.common.result import RunResult
 from ctm.common.robots import load_robot
 from ctm.common.scenario import ScenarioError, from_json, load_scenario, to_json
 from ctm.common.setup import gateway_of
@@ -41,15 +43,15 @@ PATIENT_WATCHDOG = ("gateway.watchdog_misses=200", "gateway.watchdog_timeout=0.2
 FIELDS = ("q", "dq", "q_d", "q_hat", "dq_hat", "u", "u_psi", "tau", "tau_applied", "tau_d")
 
 
-def assert_reproduces_inproc(result: dict, scenario) -> None:
-    log = read_log(Path(result["mcap"]))
+def assert_reproduces_inproc(result: RunResult, scenario) -> None:
+    log = read_log(Path(result.mcap))
     reference = run_inproc(scenario)
     assert log.complete, log.warning
     assert log.counts == {**{kind: scenario.steps for kind in TICK_KINDS}, "event": 2}, "one of each per tick"
     for field in FIELDS:
         np.testing.assert_allclose(getattr(log.trace, field), getattr(reference, field), rtol=0, atol=1e-9,
                                    err_msg=field)
-    assert {k: v for k, v in result.items() if k not in ("mcap", "rss_mb")} == evaluate(reference)
+    assert msgspec.structs.replace(result, mcap=None, rss_mb={}) == evaluate(reference)
 
 
 def test_two_lockstep_runs_at_once_each_reproduce_the_inprocess_run(tmp_path: Path) -> None:
@@ -58,7 +60,7 @@ def test_two_lockstep_runs_at_once_each_reproduce_the_inprocess_run(tmp_path: Pa
     scenarios = [load_scenario(name, ["duration=0.5"]) for name in ("paper-2link", "paper-panda6")]
     with ThreadPoolExecutor(2) as pool:
         results = list(pool.map(lambda s: run_distributed(s, tmp_path, progress=False), scenarios))
-    assert len({Path(r["mcap"]) for r in results}) == 2 and all(Path(r["mcap"]).parent == tmp_path for r in results)
+    assert len({Path(r.mcap) for r in results}) == 2 and all(Path(r.mcap).parent == tmp_path for r in results)
     for result, scenario in zip(results, scenarios):
         assert_reproduces_inproc(result, scenario)
 
@@ -70,7 +72,7 @@ def test_realtime_run_reports_round_trips_and_misses(tmp_path: Path) -> None:
     result = json.loads(out.stdout)
     # A loaded machine may miss more than the 1 % a run may miss and still be `ok`: it says so.
     assert result["outcome"] in ("ok", "degraded") and out.returncode == (0 if result["outcome"] == "ok" else 3)
-    assert result["mode"] == "realtime" and isinstance(result["deadline_misses"], int)
+    assert result["mode"] == "realtime" and isinstance(result["gateway"]["missed"], int)
     assert 0 < result["rtt_us"]["p50"] <= result["rtt_us"]["p99"] <= result["rtt_us"]["max"]
     log = read_log(Path(result["mcap"]))
     # Realtime drops a message rather than stall the loop on a full queue: rare on loopback.
@@ -79,7 +81,7 @@ def test_realtime_run_reports_round_trips_and_misses(tmp_path: Path) -> None:
     end = next(e for e in log.events if e["kind"] == "end")
     # The last State is sent before its tick's miss can be counted: the end Event has the full count.
     missed = end["counts"].get("missed", 0)
-    assert log.trace.misses <= result["deadline_misses"] == missed
+    assert log.trace.misses <= result["gateway"]["missed"] == missed
     # A miss has no round trip; a tick lost from the log takes its State's round trip with it.
     no_round_trip = int(np.isnan(log.trace.rtt_us[1:]).sum())
     assert no_round_trip <= missed <= no_round_trip + lost
@@ -105,7 +107,7 @@ def test_malformed_messages_are_counted_and_reported_not_fatal(tmp_path: Path) -
             states.put(CODECS["state"].encode(state(10**6, [float("nan")])))  # one joint of two
             states.put(CODECS["state"].encode(state(10**6 + 1, [float("nan"), 0.0])))
             result = future.result(timeout=120)
-    log = read_log(Path(result["mcap"]))
+    log = read_log(Path(result.mcap))
     assert log.trace.ticks == scenario.steps
     rejected = [e for e in log.events if e["kind"] == "rejected"]
     assert sum(e["source"] == "plant" for e in rejected) == 2
@@ -286,8 +288,8 @@ def test_a_hung_controller_trips_the_watchdog_into_the_safe_state_in_realtime(tm
     trips = [e for e in log.events if e["kind"] == "watchdog"]
     assert len(trips) == 1 and "without a valid torque" in trips[0]["detail"]
     result = evaluate(log.trace, complete=log.complete)
-    assert result["outcome"] == "safe-state" and result["watchdog_trips"] == 1 and "watchdog tripped" in result["reason"]
-    assert result["max_consecutive_misses"] >= 200  # 0.2 s without a valid torque, at 1 kHz
+    assert result.outcome == "safe-state" and result.gateway.watchdog == 1 and "watchdog tripped" in result.reason
+    assert result.gateway.max_consecutive_misses >= 200  # 0.2 s without a valid torque, at 1 kHz
     end = next(e for e in log.events if e["kind"] == "end")
     assert end["counts"]["watchdog"] == 1 and end["counts"]["missed"] >= scenario.gateway.watchdog_misses
     # After the trip the applied torque is the safe one, whatever the controller asked for: the

@@ -32,7 +32,7 @@ OWN_TOPICS = {f"/{kind}" for kind in MESSAGES}
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     scenario = load_scenario("paper-2link", ["duration=2", "clock.mode=lockstep"])
-    return Path(run_distributed(scenario, tmp_path_factory.mktemp("viewer"), progress=False)["mcap"])
+    return Path(run_distributed(scenario, tmp_path_factory.mktemp("viewer"), progress=False).mcap)
 
 
 @pytest.fixture(scope="module")

@@ -58,8 +58,8 @@ class Clocked(StillArm):
         return super().read()
 
 
-class NoHold:
-    """Not a drive: it has no safe state."""
+class NoHold(Drive):
+    """A drive without its safe state."""
 
     joints, torque_limit = ["a", "b"], np.ones(2)
 

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Annotated, Callable, Optional
 import numpy as np
 import typer
 
+from ctm.common.result import RunResult, as_dict
 from ctm.common.scenario import Scenario
 from ctm.runtime.scheduling import RT_PRIORITY
 from ctm.services.serve import ConfigOpt, ConnectOpt, ListenOpt
@@ -34,7 +35,7 @@ from ctm.services.serve import ConfigOpt, ConnectOpt, ListenOpt
 if TYPE_CHECKING:
     from ctm.common.drive import Drive
 
-Runner = Callable[[Scenario, Path], dict]  # a realtime run's result, as ctm.apps.launch.run_distributed gives it
+Runner = Callable[[Scenario, Path], RunResult]  # a realtime run, as ctm.apps.launch.run_distributed gives it
 
 PARTS = ("core", "loop", "lockstep")
 OLD_RK4_ABA_CALLS = 16  # ABA calls per tick of the plant's integrator before issue 12: RK4, 4 sub-steps
@@ -138,20 +139,20 @@ def loop(scenario: Scenario, out: Path, rt_priority: int = RT_PRIORITY, runner: 
     baseline = ping(realtime.duration, realtime.clock.rate, state_size(realtime), rt_priority=rt_priority)
     run = (runner or (lambda chosen, to: run_distributed(chosen, to, progress=False, rt_priority=rt_priority)))(
         realtime, out)
-    steps = run["closing"]["seq"] if run.get("closing") else run["steps"]
-    result = {"scenario": scenario.name, "seconds": realtime.duration, "steps": steps,
-              "deadline_misses": run["deadline_misses"], "max_consecutive_misses": run["max_consecutive_misses"],
-              "watchdog_trips": run["watchdog_trips"], "rtt_us": run.get("rtt_us"),
-              "baseline_rtt_us": baseline["rtt_us"], "sched_fifo": baseline["sched_fifo"],
-              "rss_mb": {name: round(mb, 1) for name, mb in run["rss_mb"].items()}, "outcome": run["outcome"],
-              "mcap": run["mcap"], **({"placement": run["placement"]} if "placement" in run else {})}
+    steps = run.closing.seq if run.closing and run.closing.seq is not None else run.steps
+    figures = as_dict(run)  # the run's own figures, spelled as in its result
+    result = {"scenario": scenario.name, "seconds": realtime.duration, "steps": steps, "gateway": figures["gateway"],
+              "rtt_us": figures.get("rtt_us"), "baseline_rtt_us": baseline["rtt_us"], "sched_fifo": baseline["sched_fifo"],
+              "rss_mb": {name: round(mb, 1) for name, mb in run.rss_mb.items()}, "outcome": run.outcome,
+              "mcap": run.mcap, **({"placement": run.placement} if run.placement else {})}
     if result["rtt_us"]:
         result["rtt_ratio"] = {q: result["rtt_us"][q] / baseline["rtt_us"][q] for q in ("p50", "p99", "max")}
-    share = result["deadline_misses"] / max(1, steps)
-    result["verdict"] = (f"{100 * share:.2f} % deadline misses, at most {result['max_consecutive_misses']} in a row "
+    counts = run.gateway
+    share = counts.missed / max(1, steps)
+    result["verdict"] = (f"{100 * share:.2f} % deadline misses, at most {counts.max_consecutive_misses} in a row "
                          f"(the watchdog trips at {realtime.gateway.watchdog_misses}): "
-                         + ("fit for realtime" if share <= 0.001 and not result["watchdog_trips"] else
-                            "marginal" if share <= 0.01 and not result["watchdog_trips"] else "NOT fit"))
+                         + ("fit for realtime" if share <= 0.001 and not counts.watchdog else
+                            "marginal" if share <= 0.01 and not counts.watchdog else "NOT fit"))
     return result
 
 
@@ -238,8 +239,8 @@ def rows_of(part: str, result: dict) -> list[tuple[str, str, str, str]]:
     if part == "loop":
         rows = [("placed", ", ".join(f"{service} on {agent}" for service, agent in result["placement"].items()),
                  "this machine", "")] if "placement" in result else []
-        rows += [("deadline misses", f"{result['deadline_misses']} of {result['steps']}", "", ""),
-                ("most misses in a row", str(result["max_consecutive_misses"]), "", "")]
+        rows += [("deadline misses", f"{result['gateway']['missed']} of {result['steps']}", "", ""),
+                ("most misses in a row", str(result["gateway"]["max_consecutive_misses"]), "", "")]
         for q in ("p50", "p99", "max"):
             ratio = f"{result['rtt_ratio'][q]:.2f}×" if "rtt_ratio" in result else ""
             rows.append((f"round trip {q} [µs]", us(result["rtt_us"], q), us(result["baseline_rtt_us"], q), ratio))

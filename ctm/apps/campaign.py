@@ -26,17 +26,13 @@ import hashlib
 import importlib.resources
 import itertools
 import json
-import os
 import re
 import signal
-import time
 import tomllib
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from contextlib import AbstractContextManager, contextmanager
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass
-from multiprocessing import get_context
 from pathlib import Path
-from typing import Annotated, Callable, Iterator, NoReturn, Optional, Protocol, Sequence
+from typing import Annotated, NoReturn, Optional, Sequence
 
 import msgspec
 import typer
@@ -46,8 +42,11 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from ctm.common.scenario import Scenario, ScenarioError, load_scenario, to_json
 from ctm.common.statistics import dotted, flatten, group, joint_column, spread
-from ctm.apps.evaluate import evaluate_log, print_lines
-from ctm.runtime.log import LogError, LogWriter
+from ctm.common.result import RunResult, as_dict
+from ctm.runtime.output import done, err_console, fail
+from ctm.apps.evaluate import evaluate_log
+from ctm.apps.pool import Local, Pool, Run, Where, default_workers, mcap_path, one_line
+from ctm.runtime.log import LogError
 from ctm.apps.tables import ROWS
 
 PER_JOINT_METRICS = tuple(key for key, _ in ROWS)
@@ -70,14 +69,6 @@ class CampaignFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, fro
     set: dict[str, object] = {}
     grid: dict[str, object] = {}
     plot: list[Plot] = []
-
-
-@dataclass(frozen=True)
-class Run:
-    run_id: str
-    values: dict[str, object]  # grid path → value, and "seed" when the campaign has seeds
-    overrides: tuple[str, ...]  # `ctm run --set` assignments that make this run from the base
-    scenario: Scenario
 
 
 @dataclass(frozen=True)
@@ -182,79 +173,13 @@ def check_plot(plot: Plot, axes: dict[str, list], source: str) -> None:
 
 # ------------------------------------------------------------------------------------- execute
 
-def mcap_path(out_dir: Path, run_id: str) -> Path:
-    return out_dir / f"{run_id}.mcap"
-
-
-def record_inproc(scenario: Scenario, path: Path, run_id: str) -> Path:
-    """Plant and controller in this process (`run_inproc`), every message into an MCAP."""
-    from ctm.common.drive import capabilities
-    from ctm.common.messages import TICK_KINDS, Event
-    from ctm.common.setup import validate
-    from ctm.apps.inproc import run_inproc  # the numerical core, loaded by the runs, not by `ctm` itself
-    from ctm.runtime.views import Views
-    from ctm.services.gateway.drives import drive_class
-
-    validate(scenario)  # before the writer: a rejected scenario leaves no file
-    writer = LogWriter(path, scenario, run_id, views=Views(scenario))
-    # As the recorder logs a run: log time is tick 0's wall-clock time plus the simulated time.
-    tick0 = time.time_ns()
-    truth = capabilities(drive_class(scenario.plant.drive))["truth"]
-    start = Event(t=0.0, source="plant", kind="start", detail=f"{scenario.steps} ticks, in process", seq=0,
-                  wall_ns=tick0, channels=[kind for kind in TICK_KINDS if truth or kind != "truth"])
-    writer.write("event", start, tick0)
-    run_inproc(scenario, lambda kind, message, t: writer.write(kind, message, tick0 + round(t * 1e9)))
-    writer.close()
-    return path
-
-
-def execute_inproc(scenario: Scenario, out_dir: Path, run_id: str) -> dict:
-    result, _ = evaluate_log(record_inproc(scenario, mcap_path(out_dir, run_id), run_id))
-    return result
-
-
-def execute_zenoh(scenario: Scenario, out_dir: Path, run_id: str) -> dict:
-    from ctm.apps.launch import run_distributed
-
-    return run_distributed(scenario, out_dir, progress=False, run_id=run_id)
-
-
-Execute = Callable[[Scenario, Path, str], dict]
-BACKENDS: dict[str, Execute] = {"zenoh": execute_zenoh, "inproc": execute_inproc}
-
-
-# One lockstep run over Zenoh keeps ~1.3 cores busy (plant, controller, recorder; measured with
-# paper-2link). On 2 cores, 6 runs of 5 s took 41 s one at a time, 33 s two at a time, 35 s three.
-CORES_PER_DISTRIBUTED_RUN = 1.3
-
-
-def default_workers(backend: str) -> int:
-    """Runs at a time that the machine sustains: one per core in process, fewer over Zenoh."""
-    cores = os.cpu_count() or 1
-    return max(1, cores if backend == "inproc" else round(cores / CORES_PER_DISTRIBUTED_RUN))
-
-
 @dataclass
 class Outcome:
     run: Run
     status: str  # "done", "reused", "failed" or "not run"
-    result: dict | None = None
+    result: RunResult | None = None
     error: str = ""
     seconds: float = 0.0
-
-
-def attempt(backend: str, scenario: Scenario, out_dir: Path, run_id: str) -> tuple[dict | None, str, float]:
-    """One run in a worker process: its metrics, or the error that stopped it (never raises)."""
-    start = time.monotonic()
-    try:
-        return BACKENDS[backend](scenario, out_dir, run_id), "", time.monotonic() - start
-    except Exception as err:  # a failed run is recorded, the campaign goes on
-        return None, one_line(err), time.monotonic() - start
-
-
-def one_line(err: BaseException) -> str:
-    """An error as one CSV- and table-friendly line (stability reports span several)."""
-    return " ".join(f"{type(err).__name__}: {err}".split())
 
 
 def reuse(run: Run, out_dir: Path, console: Console) -> Outcome | None:
@@ -271,13 +196,14 @@ def reuse(run: Run, out_dir: Path, console: Console) -> Outcome | None:
     except LogError as err:
         damage = err.damage
     else:
-        if log.complete and not log.problems and result["outcome"] != "aborted":  # cut short or aborted: again
+        if log.complete and not log.problems and result.outcome != "aborted":  # cut short or aborted: again
             return Outcome(run, "reused", result)
         damage = log.problems
     if damage:
         aside = set_aside(path)
         more = f" (and {len(damage) - 1} more problems)" if len(damage) > 1 else ""
-        print_lines(console, "warning", [f"{damage[0]}{more}; kept as {aside.name}, running {run.run_id} again"])
+        console.print(f"[yellow]warning:[/yellow] {escape(damage[0])}{more}; kept as {escape(aside.name)}, running "
+                      f"{run.run_id} again", highlight=False, soft_wrap=True)
     return None
 
 
@@ -294,64 +220,6 @@ def progress_bar(console: Console) -> Progress:
                     TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=console)
 
 
-Attempted = tuple[dict | None, str, float]  # what `attempt` gives: metrics, error, seconds
-
-
-class Pool(Protocol):
-    """Where the runs of one `execute_all` go: this machine's processes or a Dask cluster."""
-
-    def slots(self) -> int:
-        """How many runs to keep submitted: as many as can run at once now."""
-
-    def submit(self, run: Run) -> Future:
-        """Start `run`; the future's value is what `collect` takes."""
-
-    def collect(self, run: Run, value: object) -> Attempted:
-        """The run's outcome on this machine, its MCAP in the out directory."""
-
-    def shutdown(self) -> None:
-        """Wait for the runs that are running; start no other."""
-
-
-class Where(Protocol):
-    """A kind of pool, named in reports (`str`)."""
-
-    def open(self, out_dir: Path) -> AbstractContextManager[Pool]: ...
-
-
-@dataclass(frozen=True)
-class Local:
-    """Runs in spawned processes of this machine, `workers` at a time."""
-
-    backend: str
-    workers: int
-
-    def __str__(self) -> str:
-        return f"{self.backend}, {self.workers} at a time"
-
-    @contextmanager
-    def open(self, out_dir: Path) -> Iterator[Pool]:
-        with ProcessPoolExecutor(max(1, self.workers), mp_context=get_context("spawn")) as executor:
-            yield LocalPool(self, executor, out_dir)
-
-
-@dataclass(frozen=True)
-class LocalPool:
-    where: Local
-    executor: ProcessPoolExecutor
-    out_dir: Path
-
-    def slots(self) -> int:
-        return max(1, self.where.workers)
-
-    def submit(self, run: Run) -> Future:
-        return self.executor.submit(attempt, self.where.backend, run.scenario, self.out_dir, run.run_id)
-
-    def collect(self, run: Run, value: object) -> Attempted:
-        return value  # the worker process wrote the MCAP where it belongs
-
-    def shutdown(self) -> None:
-        self.executor.shutdown(wait=True, cancel_futures=True)
 
 
 def where_of(backend: str, workers: int | None, scheduler: str | None) -> Where:
@@ -371,7 +239,7 @@ def execute_all(runs: Sequence[Run], out_dir: Path, where: Where, console: Conso
     are returned with the rest "not run", so that the caller still writes what is done."""
     unique = list({run.run_id: run for run in runs}.values())  # studies may share a run
     outcomes: dict[str, Outcome] = {}
-    with where.open(out_dir) as pool, progress_bar(console or Console(stderr=True)) as bar:
+    with where.open(out_dir) as pool, progress_bar(console or err_console) as bar:
         checking = bar.add_task("checking existing logs", total=len(unique), running=0, failed=0)
         for run in unique:
             found = reuse(run, out_dir, bar.console)
@@ -410,8 +278,8 @@ def finish(run: Run, future: Future, pool: Pool) -> Outcome:
         return Outcome(run, "not run", error="interrupted")
     except Exception as err:  # the worker itself died (BrokenProcessPool, KilledWorker), or its MCAP did not arrive
         return Outcome(run, "failed", error=one_line(err))
-    if result and result.get("outcome") == "aborted":  # it has a log, but not of the whole run: a failure
-        return Outcome(run, "failed", result, result["reason"], seconds)
+    if result and result.outcome == "aborted":  # it has a log, but not of the whole run: a failure
+        return Outcome(run, "failed", result, result.reason, seconds)
     return Outcome(run, "done" if result else "failed", result, error, seconds)
 
 
@@ -424,7 +292,8 @@ def rows_of(campaign: Campaign, outcomes: Sequence[Outcome]) -> list[dict]:
     """One flat row per run: id, status, grid values, then every metric per joint."""
     return [{"run_id": o.run.run_id, "status": o.status, "error": o.error, "seconds": round(o.seconds, 2),
              **{c: o.run.values[c] for c in campaign.columns},
-             **flatten({k: v for k, v in (o.result or {}).items() if k not in MACHINE_FIGURES})} for o in outcomes]
+             **flatten({k: v for k, v in (as_dict(o.result) if o.result else {}).items() if k not in MACHINE_FIGURES})}
+            for o in outcomes]
 
 
 def write_csv(rows: Sequence[dict], path: Path) -> Path:
@@ -498,8 +367,7 @@ def run_campaign(campaign: Campaign, out: Path, where: Where) -> list[Outcome]:
 
 def refuse(message: str) -> NoReturn:
     """Bad input, or a cluster that cannot take the runs: one line, exit 2."""
-    Console(stderr=True).print(f"[red]error:[/red] {escape(message)}", highlight=False, soft_wrap=True)
-    raise typer.Exit(2)
+    fail(message)
 
 
 WorkersOption = Annotated[Optional[int], typer.Option(
@@ -533,6 +401,5 @@ def command(
     except ClusterError as error:
         refuse(str(error))
     counts = {s: sum(o.status == s for o in outcomes) for s in ("done", "reused", "failed", "not run")}
-    Console(stderr=True).print(f"{campaign.name}: " + ", ".join(f"{n} {s}" for s, n in counts.items())
-                               + f" → {out}/summary.md")
+    done(f"{campaign.name}: " + ", ".join(f"{n} {s}" for s, n in counts.items()) + f" → {out}/summary.md")
     raise typer.Exit(130 if counts["not run"] else 1 if counts["failed"] else 0)

@@ -32,6 +32,7 @@ from multiprocessing import current_process, get_context
 from pathlib import Path
 from typing import Iterator
 
+import msgspec
 import dask
 from distributed import Client, Worker
 from distributed.comm import resolve_address
@@ -39,7 +40,7 @@ from distributed.diagnostics.plugin import WorkerPlugin
 from rich.console import Console
 
 from ctm.common.scenario import Scenario
-from ctm.apps.campaign import Attempted, Run, attempt, mcap_path, one_line
+from ctm.apps.pool import Attempted, Run, attempt, mcap_path, one_line
 
 RESOURCE = "zenoh"  # worker resource: Zenoh runs the worker's machine holds at once
 EXECUTOR = "ctm-runs"  # the worker executor that the runs go to (`RunProcesses`)
@@ -259,7 +260,7 @@ class ClusterPool:
             place(sent, path)
             self.delivered["sent" if sent.data is not None else "written"] += 1
         # The path where this machine has the log, as a local campaign's results say.
-        return ({**result, "mcap": str(path)} if result else None), error, seconds
+        return (msgspec.structs.replace(result, mcap=str(path)) if result else None), error, seconds
 
     def shutdown(self) -> None:
         self.executor.shutdown(wait=True)

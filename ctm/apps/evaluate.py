@@ -4,32 +4,35 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated, Optional, Sequence
+from typing import Annotated, Optional
 
+import msgspec
 import typer
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
 from ctm.common.metrics import evaluate
+from ctm.common.result import RunResult, as_dict
 from ctm.common.statistics import flatten
 from ctm.runtime.log import Log, LogError, read_log
-from ctm.apps.tables import ROWS
+from ctm.runtime.output import console, problems
+from ctm.apps.tables import ROWS, show
 
-TIMING = (("deadline_misses", "misses"), ("rtt_us.p50", "RTT p50 [µs]"), ("rtt_us.p99", "RTT p99 [µs]"),
+TIMING = (("gateway.missed", "misses"), ("rtt_us.p50", "RTT p50 [µs]"), ("rtt_us.p99", "RTT p99 [µs]"),
           ("rtt_us.max", "RTT max [µs]"))
 
 
-def evaluate_log(path: Path, steady_window: float | None = None) -> tuple[dict, Log]:
-    """The metrics of the run in `path` (plus "mcap", "warning" when it is truncated and "problems" when it
-    is damaged: the metrics are then those of what could be read)."""
+def evaluate_log(path: Path, steady_window: float | None = None) -> tuple[RunResult, Log]:
+    """The result of the run in `path`, with its log (`warning` when it is truncated and `problems`
+    when it is damaged: the metrics are then those of what could be read)."""
     log = read_log(path)
-    result = evaluate(log.trace, steady_window, log.complete) | {"mcap": str(path)}
-    if not log.complete:
-        result["warning"] = log.warning
-    if log.problems:
-        result["problems"] = log.problems
-    return result, log
+    return of_log(log, path, steady_window), log
+
+
+def of_log(log: Log, path: Path, steady_window: float | None = None) -> RunResult:
+    """A read log's result, with where it came from."""
+    return msgspec.structs.replace(evaluate(log.trace, steady_window, log.complete), mcap=str(path),
+                                   warning=None if log.complete else log.warning, problems=log.problems)
 
 
 def fmt(value: object) -> str:
@@ -46,17 +49,19 @@ def whole(value: object) -> str:
 TextTable = tuple[str, list[str], list[list[str]]]  # title, header, rows
 
 
-def metric_tables(results: list[dict], labels: list[str]) -> list[TextTable]:
+def metric_tables(results: list[RunResult], labels: list[str]) -> list[TextTable]:
     """One table per metric, as the paper's Tables III and IV: a row per run, a column per joint."""
-    joints = max(len(r["rms_tracking_error"]) for r in results)
+    joints = max(len(r.rms_tracking_error) for r in results)
     header = ["run", "method", *(f"joint {j + 1}" for j in range(joints))]
     tables = []
     for key, title in ROWS:
-        rows = [[label, r["method"], *map(fmt, r[key])] for r, label in zip(results, labels) if r.get(key) is not None]
+        rows = [[label, r.method, *map(fmt, getattr(r, key))] for r, label in zip(results, labels)
+                if getattr(r, key) is not None]
         if rows:
             tables.append((title, header, rows))
-    if any(r.get("mode") == "realtime" or r.get("deadline_misses") for r in results):
-        rows = [[label, r["method"], *(whole(flatten(r).get(key)) for key, _ in TIMING)] for r, label in zip(results, labels)]
+    if any(r.mode == "realtime" or r.gateway.missed for r in results):
+        rows = [[label, r.method, *(whole(flatten(as_dict(r)).get(key)) for key, _ in TIMING)]
+                for r, label in zip(results, labels)]
         tables.append(("timing", ["run", "method", *(name for _, name in TIMING)], rows))
     return tables
 
@@ -70,13 +75,6 @@ def rich_table(title: str, header: list[str], rows: list[list[str]]) -> Table:
     return table
 
 
-def print_lines(console: Console, severity: str, lines: Sequence[str]) -> None:
-    """Problems as `error: …` or `warning: …`, one line each, however wide."""
-    colour = "red" if severity == "error" else "yellow"
-    for line in lines:
-        console.print(f"[{colour}]{severity}:[/{colour}] {escape(line)}", highlight=False, soft_wrap=True)
-
-
 def command(
     logs: Annotated[list[Path], typer.Argument(help="MCAP logs written by a run", show_default=False)],
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object per log, one per line")] = False,
@@ -88,33 +86,29 @@ def command(
     Exits 0 if every run's outcome is ok, 3 if any is degraded, safe-state or aborted, 2 if a file
     is not a ctm log or is damaged (a line per problem on stderr; what was read is still printed).
     A truncated log (its recorder was killed) is evaluated up to its last complete chunk, with a warning."""
-    err = Console(stderr=True)
     results, failed = [], False
     for path in logs:
         try:
             result, _ = evaluate_log(path, steady_window)
         except LogError as error:
-            print_lines(err, "error", error.lines)
+            problems("error", error.lines)
             failed = True
             continue
-        print_lines(err, "warning", [result["warning"]] if "warning" in result else [])
-        print_lines(err, "error", result.get("problems", []))
-        failed = failed or "problems" in result
+        problems("warning", [result.warning] if result.warning else [])
+        problems("error", result.problems)
+        failed = failed or bool(result.problems)
         results.append(result)
     if as_json or len(results) == 1:
-        from ctm.cli import show  # cli imports this module: import at call time
-
         for result in results:
             show(result, as_json)
     elif results:
-        out = Console()
-        labels = [Path(r["mcap"]).stem + (" (truncated)" if "warning" in r else "")
-                  + (" (damaged)" if "problems" in r else "") for r in results]
+        labels = [Path(r.mcap).stem + (" (truncated)" if r.warning else "") + (" (damaged)" if r.problems else "")
+                  for r in results]
         for table in metric_tables(results, labels):
-            out.print(rich_table(*table))
+            console.print(rich_table(*table))
     raise typer.Exit(2 if failed else exit_code(results))
 
 
-def exit_code(results: list[dict]) -> int:
+def exit_code(results: list[RunResult]) -> int:
     """0 when every run's outcome is ok, else 3 (the README's table of exit codes)."""
-    return 0 if all(r.get("outcome") == "ok" for r in results) else 3
+    return 0 if all(r.outcome == "ok" for r in results) else 3

@@ -23,16 +23,17 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator, Protocol
 
-from rich.console import Console
-from rich.markup import escape
+import msgspec
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from ctm.common.keys import SERVICES, check_run_id
-from ctm.common.metrics import evaluate
+from ctm.common.result import RunResult
 from ctm.common.scenario import Scenario, to_json
 from ctm.common.setup import validate
 from ctm.apps.forkserver import Service
 from ctm.runtime.log import LogError, read_log
+from ctm.runtime.output import err_console, problems
+from ctm.apps.evaluate import of_log
 from ctm.runtime.runkey import write_key
 from ctm.runtime.signals import on_stop_signals
 from ctm.services.gateway.drives import check as check_drive
@@ -183,7 +184,7 @@ class Services:
 def progress_bar(enabled: bool, run_id: str, steps: int) -> Iterator[Callable[[int], None]]:
     """A function of the latest tick that draws a bar, once the run has lasted SHOW_AFTER_S."""
     bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("ticks"),
-                   TimeElapsedColumn(), console=Console(stderr=True), transient=True)
+                   TimeElapsedColumn(), console=err_console, transient=True)
     task = bar.add_task(run_id, total=steps)
     started = time.monotonic()
 
@@ -252,7 +253,7 @@ def check_output(out_dir: Path) -> None:
 
 def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, run_id: str | None = None,
                     peer_timeout: float = PEER_TIMEOUT_S, endpoint: str | None = None,
-                    live: int | None = None, rt_priority: int | None = None, key_file: Path | None = None) -> dict:
+                    live: int | None = None, rt_priority: int | None = None, key_file: Path | None = None) -> RunResult:
     """Run `scenario` over Zenoh as three processes; its metrics and outcome, as `evaluate` gives
     them, plus `mcap` (and `failed`, the services that did not exit 0, and `signal`, if a signal
     stopped the run). A run that failed before its recorder wrote a log raises LaunchError.
@@ -277,7 +278,7 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
         services, failed, caught = supervised(lambda: Services(argv, Path(scratch)), run_id, scenario.steps, progress)
         report = failure_report(services, failed) if services else ""
         codes = {name: services.returncode(name) for name in failed}
-    return {**outcome(mcap, report, codes, caught), "rss_mb": services.rss_mb if services else {}}
+    return msgspec.structs.replace(outcome(mcap, report, codes, caught), rss_mb=services.rss_mb if services else {})
 
 
 def supervised(start: Callable[[], Where], run_id: str, steps: int,
@@ -299,22 +300,14 @@ def supervised(start: Callable[[], Where], run_id: str, steps: int,
     return services, failed, caught
 
 
-def outcome(mcap: Path, report: str, failed: dict[str, int | None], caught: list[int]) -> dict:
-    """The run's metrics and outcome from its log, with what failed and the signal that stopped it."""
+def outcome(mcap: Path, report: str, failed: dict[str, int | None], caught: list[int]) -> RunResult:
+    """The run's result from its log, with what failed and the signal that stopped it."""
     if not mcap.is_file():
         raise LaunchError(f"the distributed run failed before its recorder wrote a log:\n{report}")
     try:
         log = read_log(mcap)
     except LogError as err:
         raise LaunchError(f"the distributed run left no readable log ({err}):\n{report}") from None
-    for line in [log.warning] * bool(log.warning) + log.problems:
-        Console(stderr=True).print(f"[yellow]warning:[/yellow] {escape(line)}", highlight=False, soft_wrap=True)
-    result = {**evaluate(log.trace, complete=log.complete), "mcap": str(mcap)}
-    if log.problems:
-        result["problems"] = log.problems
-    if failed:
-        result["failed"] = failed
-        result["failure"] = report
-    if caught:
-        result["signal"] = caught[0]
-    return result
+    problems("warning", [log.warning] * bool(log.warning) + log.problems)
+    return msgspec.structs.replace(of_log(log, mcap), failed=failed, failure=report if failed else None,
+                                   signal=caught[0] if caught else None)

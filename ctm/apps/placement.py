@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
 
 import msgspec
-from rich.console import Console
 
 import ctm
 from ctm.common.agents import (AgentInfo, Fetch, LogChunk, PlacementError, RunStatus, ServiceStatus, Start, Started,
@@ -28,6 +27,8 @@ from ctm.common.agents import (AgentInfo, Fetch, LogChunk, PlacementError, RunSt
 from ctm.common.auth import new_key
 from ctm.common.keys import SERVICES, agent_key, agent_log_key, agent_status_key, agent_token, check_run_id, launcher_token
 from ctm.common.messages import SCHEMA_HASH
+from ctm.common.result import RunResult
+from ctm.runtime.output import warning
 from ctm.common.scenario import Scenario, to_json
 from ctm.common.setup import validate
 from ctm.apps.launch import (PEER_TIMEOUT_S, LaunchError, check_output, failure_report, new_run_id, outcome,
@@ -81,8 +82,7 @@ def agents_on(session: zenoh.Session, names: Sequence[str] = (), timeout: float 
             if info is not None and info.name in seen:
                 infos[info.name] = info
     for name in sorted(seen - infos.keys()):
-        Console(stderr=True).print(f"[yellow]warning:[/yellow] agent {name} is on the network but did not say what "
-                                   f"it is within {ANSWER_S:g} s: left out", highlight=False)
+        warning(f"agent {name} is on the network but did not say what it is within {ANSWER_S:g} s: left out")
     return sorted(infos.values(), key=lambda info: info.name)
 
 
@@ -235,7 +235,7 @@ class Placed:
 
 def run_placed(scenario: Scenario, wanted: dict[str, str], out_dir: Path, config: zenoh.Config,
                progress: bool = True, run_id: str | None = None, peer_timeout: float = PEER_TIMEOUT_S,
-               rt_priority: int | None = None) -> dict:
+               rt_priority: int | None = None) -> RunResult:
     """Run `scenario` with its services on the agents `wanted` selects (service → name or
     label=value; the others where place puts them), over the Zenoh of `config`: what
     ctm.apps.launch.run_distributed returns, plus `placement` (service → agent). PlacementError before
@@ -268,4 +268,4 @@ def run_placed(scenario: Scenario, wanted: dict[str, str], out_dir: Path, config
         finally:
             placed.close(forget=not kept)
             token.undeclare()
-    return {**outcome(mcap, report, codes, caught), "placement": placed.at, "rss_mb": placed.rss_mb}
+    return msgspec.structs.replace(outcome(mcap, report, codes, caught), placement=placed.at, rss_mb=placed.rss_mb)

@@ -14,12 +14,13 @@ from typing import TYPE_CHECKING, Annotated, Callable, Sequence
 
 import numpy as np
 import typer
-from rich.console import Console
 
 from ctm.common.scenario import to_dict
 from ctm.common.statistics import differing, group, joint_column, spread
 from ctm.common.trace import Trace
-from ctm.apps.evaluate import evaluate_log, metric_tables, print_lines
+from ctm.common.result import RunResult
+from ctm.runtime.output import console, problems
+from ctm.apps.evaluate import evaluate_log, metric_tables
 from ctm.runtime.log import LogError
 from ctm.apps.tables import ROWS
 
@@ -178,7 +179,7 @@ def _is_number(value: object) -> bool:
     return NUMBER.fullmatch(str(value)) is not None
 
 
-def metrics_markdown(results: Sequence[dict], labels: Sequence[str]) -> str:
+def metrics_markdown(results: Sequence[RunResult], labels: Sequence[str]) -> str:
     return "\n".join(f"**{title}**\n\n{markdown_table(header, rows)}"
                      for title, header, rows in metric_tables(list(results), list(labels)))
 
@@ -204,8 +205,8 @@ def write_report(sources: Sequence[Path], out: Path,
         except LogError as err:
             errors += err.lines
             continue
-        warnings += [result["warning"]] if "warning" in result else []
-        errors += result.get("problems", [])
+        warnings += [result.warning] if result.warning else []
+        errors += result.problems
         results.append(result)
         traces.append(log.trace)
         names.append(path.stem)
@@ -213,9 +214,9 @@ def write_report(sources: Sequence[Path], out: Path,
         return None, warnings, errors + ["no readable ctm log among " + ", ".join(map(str, sources))]
     labels = labels_for(traces, names)
     figures = plot_traces(traces, labels, out)
-    lines = [f"# Report: {', '.join(sorted({r['scenario'] for r in results}))}\n",
+    lines = [f"# Report: {', '.join(sorted({r.scenario for r in results}))}\n",
              "| run | label | log |", "|---|---|---|",
-             *(f"| {n} | {lab} | `{r['mcap']}` |" for n, lab, r in zip(names, labels, results)), "",
+             *(f"| {n} | {lab} | `{r.mcap}` |" for n, lab, r in zip(names, labels, results)), "",
              metrics_markdown(results, labels), "## Figures\n",
              *(f"![{f.stem}]({f.name})\n" for f in figures)]
     if warnings or errors:
@@ -235,10 +236,9 @@ def command(
     Exits 2 if a file is not a ctm log or is damaged, a line per problem on stderr; what was read is still reported.
 
     A truncated log (its recorder was killed) is shown up to its last complete chunk, with a warning."""
-    err = Console(stderr=True)
     report, warnings, errors = write_report(sources, out, steady_window)
-    print_lines(err, "warning", warnings)
-    print_lines(err, "error", errors)
+    problems("warning", warnings)
+    problems("error", errors)
     if report:
-        Console().print(f"wrote {report} and its figures")
+        console.print(f"wrote {report} and its figures", highlight=False)
     raise typer.Exit(2 if errors else 0)

@@ -15,18 +15,18 @@ from pathlib import Path
 from typing import Annotated, Optional, Sequence
 
 import typer
-from rich.console import Console
 
 from ctm.common.statistics import group, reduction, spread
 from ctm.apps.campaign import (Campaign, Outcome, SchedulerOption, Where, WorkersOption, execute_all, load_campaign, refuse,
                           where_of, write_results)
 from ctm.runtime.log import read_log
+from ctm.runtime.output import done
 from ctm.apps.report import METRIC_LABELS, markdown_table, plot_traces
 
-METHODS = ("PM", "OB", "CV", "FD", "CDL")
+TABLE_ORDER = ("PM", "OB", "CV", "FD", "CDL")  # the methods in the order of the paper's tables
 OK = ("done", "reused")
 
-# The paper's figures (see /shared/paper/NOTES.md), per method and joint.
+# The paper's figures (see the paper notes beside it), per method and joint.
 PAPER_TABLE_I = {"PM": [0.1364, 0.1466], "OB": [0.2221, 0.3452]}
 PAPER_TABLE_III = {
     "PM": [0.0068, 0.0033, 0.0123, 0.0091, 0.0155, 0.0103],
@@ -96,8 +96,8 @@ def percent(value: float, loss: bool) -> str:
 
 
 def by_method(outcomes: Sequence[Outcome], metric: str) -> dict[str, list[float]]:
-    return {o.run.scenario.control.method: o.result[metric] for o in outcomes
-            if o.status in OK and o.result.get(metric) is not None}
+    return {o.run.scenario.control.method: getattr(o.result, metric) for o in outcomes
+            if o.status in OK and getattr(o.result, metric) is not None}
 
 
 def paper_table(table: PaperTable, outcomes: Sequence[Outcome]) -> tuple[str, list[Loss]]:
@@ -107,7 +107,7 @@ def paper_table(table: PaperTable, outcomes: Sequence[Outcome]) -> tuple[str, li
     joints = len(next(iter(table.paper.values())))
     header = ["", *(f"joint {j + 1}" for j in range(joints))]
     rows, losses = [], []
-    for method in METHODS:
+    for method in TABLE_ORDER:
         if method in table.paper:
             rows.append([f"{method}, paper", *(f"{v:.4f}" for v in table.paper[method])])
         if method in ours:
@@ -131,13 +131,13 @@ def family_tables(outcomes: Sequence[Outcome]) -> tuple[str, list[Loss]]:
     the seeds), PM's reduction against OB, and the methods that beat PM there."""
     runs = [{"kind": o.run.scenario.disturbance.kind, "method": o.run.scenario.control.method,
              "seed": o.run.values.get("seed"), "result": o.result} for o in outcomes if o.status in OK]
-    methods = [m for m in METHODS if any(r["method"] == m for r in runs)]
+    methods = [m for m in TABLE_ORDER if any(r["method"] == m for r in runs)]
     seeds = len({r["seed"] for r in runs})
     text, losses = [], []
     for metric in FAMILY_METRICS:
         rows = []
         for (kind,), members in group(runs, ["kind"]):
-            cells = {method: [r["result"][metric] for r in rs] for (method,), rs in group(members, ["method"])}
+            cells = {method: [getattr(r["result"], metric) for r in rs] for (method,), rs in group(members, ["method"])}
             for j in range(len(cells["PM"][0])):
                 stats = {m: spread(values[j] for values in cells.get(m, [])) for m in methods}
                 pm = stats["PM"].mean
@@ -157,7 +157,7 @@ def figures(campaigns: dict[str, list[Outcome]], out: Path) -> list[Path]:
     for prefix, name, methods in (("fig4-", "paper-table1", ("PM", "OB")), ("fig7-", "paper-tables34", ("PM", "CV", "OB"))):
         chosen = [o for m in methods for o in campaigns[name] if o.status in OK and o.run.scenario.control.method == m]
         if chosen:
-            traces = [read_log(Path(o.result["mcap"])).trace for o in chosen]
+            traces = [read_log(Path(o.result.mcap)).trace for o in chosen]
             written += plot_traces(traces, [o.run.scenario.control.method for o in chosen], out, prefix)
     return written
 
@@ -226,5 +226,5 @@ def command(
     except ClusterError as error:
         refuse(str(error))
     failed = sum(o.status not in OK for o in outcomes)
-    Console(stderr=True).print(f"wrote {path} ({len(outcomes)} runs, {failed} failed)")
+    done(f"wrote {path} ({len(outcomes)} runs, {failed} failed)")
     raise typer.Exit(1 if failed else 0)

@@ -45,7 +45,7 @@ class DriveFault(RuntimeError):
 
 
 class Drive(ABC):
-    """Base class of drives: subclass it, or write a class with the same members.
+    """Base class of drives: every drive subclasses it (`from ctm.drive import Drive`).
 
     Required: `read`, `write`, `hold`, and the instance attributes `joints` and `torque_limit`.
     The rest has defaults here."""

@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from ctm.common.outcome import closing_event, verdict
+from ctm.common.result import Closing, Departure, GatewayCounts, RoundTrip, RunResult
 from ctm.common.trace import Trace
 
 
@@ -29,16 +30,12 @@ def rms(x: np.ndarray) -> list[float]:
     return np.sqrt(np.mean(x**2, axis=0)).tolist()
 
 
-GATEWAY_COUNTS = ("missed", "max_consecutive_misses", "rejected", "forged", "clamped", "watchdog", "rearmed", "late",
-                  "overrun")
-
-
-def gateway_counts(trace: Trace) -> dict[str, int]:
+def gateway_counts(trace: Trace) -> GatewayCounts:
     """The plant's final counts, from its end or aborted Event; a log cut before either falls back
     to the last State's misses."""
     closing = closing_event(trace.events)
     counts = closing.get("counts", {}) if closing else {"missed": trace.misses}
-    return {key: int(counts.get(key, 0)) for key in GATEWAY_COUNTS}
+    return GatewayCounts(**{key: int(counts.get(key, 0)) for key in GatewayCounts.__struct_fields__})
 
 
 def scenario_reference(trace: Trace) -> np.ndarray:
@@ -50,42 +47,45 @@ def scenario_reference(trace: Trace) -> np.ndarray:
     return reference.table(trace.t)[0]
 
 
-def evaluate(trace: Trace, steady_window: float | None = None, complete: bool = True) -> dict:
+def evaluate(trace: Trace, steady_window: float | None = None, complete: bool = True) -> RunResult:
     """The metrics of a run, scored against the scenario's reference, with its outcome (a log that
     is not `complete` was cut short)."""
-    window = trace.scenario.steady_window if steady_window is None else steady_window
+    scenario = trace.scenario
+    window = scenario.steady_window if steady_window is None else steady_window
     q_d = scenario_reference(trace)
     error = q_d - trace.q
     departure = np.abs(trace.q_d - q_d)
     steady = trace.t >= trace.t[-1] - window + 1e-12
-    result = {
-        "scenario": trace.scenario.name,
-        "method": trace.scenario.control.method,
-        "mode": trace.scenario.clock.mode,
-        "steps": int(trace.ticks),
-        "rms_tracking_error": rms(error),
-        "steady_state_error": np.mean(np.abs(error[steady]), axis=0).tolist(),
-        "max_tracking_error": np.max(np.abs(error), axis=0).tolist(),
-        "rms_velocity_estimation_error": None if trace.dq is None else rms(trace.dq - trace.dq_hat),
-        "rms_torque": rms(trace.tau),
-    }
-    if trace.dq is None:
-        result["absent"] = {"rms_velocity_estimation_error": (
-            f"no ground truth: drive {trace.scenario.plant.drive} is not a simulator, so the log has no true "
-            "velocity to compare the estimate with (tracking errors use the measured q)")}
-    result["gateway"] = gateway_counts(trace)
-    result["deadline_misses"] = result["gateway"]["missed"]
-    result["watchdog_trips"] = result["gateway"]["watchdog"]
-    result["max_consecutive_misses"] = result["gateway"]["max_consecutive_misses"]
-    if departure.max() > 1e-9:
-        worst = int(np.argmax(departure.max(axis=1)))
-        result["reference_departure"] = {"max_rad": float(departure.max()), "tick": int(trace.seq[worst])}
-    ruling = verdict(trace.scenario, trace.events, trace.ticks, float(departure.max()), complete)
+    ruling = verdict(scenario, trace.events, trace.ticks, float(departure.max()), complete)
     closing = closing_event(trace.events)
-    result |= {"outcome": ruling.outcome, "reason": ruling.reason,
-               "closing": None if closing is None else {key: closing.get(key) for key in ("kind", "seq", "detail")}}
+    return RunResult(
+        scenario=scenario.name, method=scenario.control.method, mode=scenario.clock.mode, steps=int(trace.ticks),
+        rms_tracking_error=rms(error),
+        steady_state_error=np.mean(np.abs(error[steady]), axis=0).tolist(),
+        max_tracking_error=np.max(np.abs(error), axis=0).tolist(),
+        rms_velocity_estimation_error=None if trace.dq is None else rms(trace.dq - trace.dq_hat),
+        rms_torque=rms(trace.tau),
+        absent={} if trace.dq is not None else {"rms_velocity_estimation_error": (
+            f"no ground truth: drive {scenario.plant.drive} is not a simulator, so the log has no true "
+            "velocity to compare the estimate with (tracking errors use the measured q)")},
+        gateway=gateway_counts(trace),
+        reference_departure=departure_of(departure, trace.seq),
+        outcome=ruling.outcome, reason=ruling.reason,
+        closing=None if closing is None else Closing(kind=closing["kind"], seq=closing.get("seq"),
+                                                     detail=closing.get("detail")),
+        rtt_us=round_trip(trace) if scenario.clock.mode == "realtime" else None)
+
+
+def departure_of(departure: np.ndarray, seq: np.ndarray) -> Departure | None:
+    if departure.max() <= 1e-9:
+        return None
+    worst = int(np.argmax(departure.max(axis=1)))
+    return Departure(max_rad=float(departure.max()), tick=int(seq[worst]))
+
+
+def round_trip(trace: Trace) -> RoundTrip | None:
     measured = trace.rtt_us[np.isfinite(trace.rtt_us)]
-    if trace.scenario.clock.mode == "realtime" and measured.size:
-        p50, p99 = np.percentile(measured, [50, 99])
-        result["rtt_us"] = {"p50": float(p50), "p99": float(p99), "max": float(measured.max())}
-    return result
+    if not measured.size:
+        return None
+    p50, p99 = np.percentile(measured, [50, 99])
+    return RoundTrip(p50=float(p50), p99=float(p99), max=float(measured.max()))

@@ -13,7 +13,7 @@ import importlib.resources
 import sys
 import tomllib
 from pathlib import Path
-from typing import Annotated, Literal, Sequence
+from typing import Annotated, Literal, Sequence, get_args
 
 import msgspec
 import numpy as np
@@ -30,7 +30,7 @@ MAX_TICKS = 10**7  # a run's disturbance table is held in memory (and its log on
 PositivePerJoint = Positive | list[Positive]
 NonNegativePerJoint = NonNegative | list[NonNegative]
 Method = Literal["CV", "FD", "OB", "CDL", "PM"]
-METHODS: tuple[str, ...] = ("CV", "FD", "OB", "CDL", "PM")
+METHODS: tuple[str, ...] = get_args(Method)  # the one list of the methods
 
 
 class ScenarioError(ValueError):

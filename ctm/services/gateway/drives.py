@@ -16,12 +16,17 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+import threading
+from collections.abc import Callable
 from importlib.metadata import EntryPoint, entry_points
+from typing import TypeVar
 
 from ctm.common.drive import Drive, capabilities, missing_members
 from ctm.common.scenario import Scenario, ScenarioError
 
 GROUP = "ctm.drives"
+IMPORT_TIMEOUT_S = 20.0  # a drive module's import (hardware libraries load in well under this)
+T = TypeVar("T")
 
 
 class DriveError(ScenarioError):
@@ -43,18 +48,50 @@ def drive_class(name: str) -> type:
         raise DriveError(f"plant.drive: unknown drive {name!r}: registered drives are {', '.join(sorted(found))}, "
                          "or give module:Class")
     module_name, _, class_name = target.partition(":")
-    if "" not in sys.path and os.getcwd() not in sys.path:
-        sys.path.insert(0, os.getcwd())  # `module:Class` names a module where the command runs, as `python -m` finds it
-    try:
-        cls = getattr(importlib.import_module(module_name), class_name)
-    except Exception as err:  # a user's module may raise anything while it loads, a SyntaxError too
-        raise DriveError(f"plant.drive: cannot load drive {name!r} ({target}): {type(err).__name__}: {err}") from None
+    if os.getcwd() not in sys.path:
+        sys.path.append(os.getcwd())  # after site-packages: a folder here named like a package never hides it
+    module = guarded(f"plant.drive: cannot load drive {name!r} ({target})", lambda: importlib.import_module(module_name),
+                     IMPORT_TIMEOUT_S)
+    cls = getattr(module, class_name, None)
     if not isinstance(cls, type):
-        raise DriveError(f"plant.drive: {target} is not a class")
+        raise DriveError(f"plant.drive: {target}: module {module_name} has no class {class_name}")
+    if not issubclass(cls, Drive):
+        raise DriveError(f"plant.drive: {target} is not a Drive: subclass ctm.drive.Drive (docs/drives.md)")
     if missing := missing_members(cls):
         raise DriveError(f"plant.drive: {target} does not implement the drive interface: missing {', '.join(missing)}")
-    # A class written without subclassing Drive gets its defaults for what it leaves out.
-    return cls if issubclass(cls, Drive) else type(cls.__name__, (cls, Drive), {"__module__": cls.__module__})
+    return cls
+
+
+def guarded(what: str, call: Callable[[], T], timeout: float | None = None) -> T:
+    """`call()`, with whatever a user's code does instead of returning made one DriveError that
+    starts with `what`: any exception (SystemExit and KeyboardInterrupt included) or, with
+    `timeout`, not returning in time (the call then runs on in a daemon thread that is abandoned)."""
+    if timeout is None:
+        return _caught(what, call)
+    done: list[T] = []
+    failed: list[DriveError] = []
+
+    def attempt() -> None:
+        try:
+            done.append(_caught(what, call))
+        except DriveError as err:
+            failed.append(err)
+
+    worker = threading.Thread(target=attempt, name="drive-import", daemon=True)
+    worker.start()
+    worker.join(timeout)
+    if worker.is_alive():
+        raise DriveError(f"{what}: it did not return within {timeout:g} s")
+    if failed:
+        raise failed[0]
+    return done[0]
+
+
+def _caught(what: str, call: Callable[[], T]) -> T:
+    try:
+        return call()
+    except BaseException as err:  # a user's module may raise anything, exit, or be interrupted while it loads
+        raise DriveError(f"{what}: {type(err).__name__}: {err}") from None
 
 
 def unfit(cls: type, scenario: Scenario, name: str) -> list[str]:
@@ -80,7 +117,7 @@ def check(scenario: Scenario) -> type:
 def open_drive(scenario: Scenario, dof: int) -> Drive:
     """The scenario's drive, constructed, for a robot of `dof` joints."""
     name = scenario.plant.drive
-    drive = check(scenario)(scenario)
+    drive = guarded(f"plant.drive: drive {name!r} failed in its constructor", lambda: check(scenario)(scenario))
     joints, limits = len(getattr(drive, "joints", ())), len(getattr(drive, "torque_limit", ()))
     if joints != dof or limits != dof:
         raise DriveError(f"drive {name} has {joints} joints and {limits} torque limits; the scenario's robot "

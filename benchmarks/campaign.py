@@ -23,7 +23,8 @@ import dask
 from distributed import LocalCluster
 from rich.console import Console
 
-from ctm.apps.campaign import Local, Outcome, Where, default_workers, execute_all, load_campaign
+from ctm.apps.campaign import Outcome, execute_all, load_campaign
+from ctm.apps.pool import Local, Where, default_workers
 from ctm.apps.cluster import RESOURCE, Cluster
 
 

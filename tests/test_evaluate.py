@@ -11,7 +11,7 @@ from mcap.writer import Writer
 from typer.testing import CliRunner
 
 from ctm.common.scenario import load_scenario
-from ctm.apps.campaign import record_inproc
+from ctm.apps.pool import record_inproc
 from ctm.cli import app
 from ctm.apps.evaluate import metric_tables
 from ctm.common.result import GatewayCounts, RoundTrip

@@ -20,7 +20,8 @@ from typer.testing import CliRunner
 
 from ctm.common.messages import MESSAGES
 from ctm.common.scenario import load_scenario
-from ctm.apps.campaign import load_campaign, mcap_path, record_inproc, reuse
+from ctm.apps.campaign import load_campaign, reuse
+from ctm.apps.pool import mcap_path, record_inproc
 from ctm.cli import app
 from ctm.runtime.log import LogWriter, read_log, topic
 

@@ -8,7 +8,7 @@ from mcap.reader import make_reader
 from ctm.common.messages import MESSAGES
 from ctm.runtime.views import VIEW_TOPICS
 from ctm.common.scenario import load_scenario
-from ctm.apps.campaign import record_inproc
+from ctm.apps.pool import record_inproc
 
 
 def test_every_channel_is_json_with_an_object_schema_of_flat_arrays(tmp_path: Path) -> None:

@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from ctm.common.scenario import load_scenario
-from ctm.apps.campaign import record_inproc
+from ctm.apps.pool import record_inproc
 from ctm.cli import app
 from ctm.runtime.log import read_log
 from ctm.apps.report import QUANTITIES, labels_for, markdown_table, plot_metric

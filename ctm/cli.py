@@ -122,7 +122,8 @@ def run(
     allow_unstable: Annotated[bool, typer.Option("--allow-unstable",
                                                  help="run even if the gains fail the sampled stability check")] = False,
     out: Annotated[Path, typer.Option(help="directory for the MCAP log")] = Path("runs"),
-    live: Annotated[Optional[int], typer.Option(help="show the run in Foxglove: WebSocket port (e.g. 8765)")] = None,
+    live: Annotated[Optional[int], typer.Option(min=1, max=65535,
+                                                help="show the run in Foxglove: WebSocket port (e.g. 8765)")] = None,
     rt_priority: Annotated[Optional[int], typer.Option(
         "--rt-priority", min=0, max=99, help="SCHED_FIFO priority of a realtime plant and controller "
                                               "(default 20 where allowed; 0: normal scheduling)")] = None,
@@ -142,6 +143,7 @@ def run(
     comes back into --out here; --connect/--listen/--config are this command's Zenoh to reach them."""
     from ctm.common.agents import PlacementError, deployment, parse_on
     from ctm.common.metrics import evaluate
+    from ctm.common.setup import validate
     from ctm.apps.inproc import run_inproc
     from ctm.apps.launch import LaunchError, OutputError, run_distributed
     from ctm.apps.tables import show
@@ -161,6 +163,7 @@ def run(
         fail("--live serves a local run's recorder to Foxglove; a placed run has none here")
     try:
         if inproc:
+            validate(chosen)
             result = evaluate(run_inproc(chosen))
         elif wanted:
             result = placed_run(chosen, wanted, out, connect, listen, config, not as_json, rt_priority)

@@ -26,6 +26,7 @@ import hashlib
 import importlib.resources
 import itertools
 import json
+import math
 import re
 import signal
 import tomllib
@@ -126,6 +127,10 @@ def seed_list(seeds: int | list[int] | None) -> list[int] | None:
     return seeds
 
 
+MAX_RUNS = 10_000
+PLAN_S = 1.2e-3  # building and checking one run's scenario, measured on a 2-core machine
+
+
 def load_campaign(source: str, seeds: int | list[int] | None = None) -> Campaign:
     """Parse and check a campaign; `seeds` replaces the file's seeds. Every run's scenario is built
     here, so a bad path or value fails before anything runs, naming the field."""
@@ -144,6 +149,10 @@ def load_campaign(source: str, seeds: int | list[int] | None = None) -> Campaign
     campaign_axes = {**axes, **({"seed": chosen} if chosen else {})}
     for plot in spec.plot:
         check_plot(plot, axes, source)
+    count = math.prod(len(values) for values in campaign_axes.values())
+    if count > MAX_RUNS:
+        raise CampaignError(f"{source}: the grid times the seeds is {count} runs, more than a campaign plans "
+                            f"({MAX_RUNS}; planning alone takes ~{count * PLAN_S:.0f} s): split it into campaigns")
     runs = tuple(plan_run(base, fixed, dict(zip(campaign_axes, combo)), source)
                  for combo in itertools.product(*campaign_axes.values()))
     return Campaign(name, spec.description, source, axes, bool(chosen), tuple(spec.plot), runs)

@@ -199,10 +199,14 @@ def progress_bar(enabled: bool, run_id: str, steps: int) -> Iterator[Callable[[i
         bar.stop()
 
 
-def supervise(services: Where, show: Callable[[int], None]) -> list[str]:
+def supervise(services: Where, show: Callable[[int], None], once_running: Callable[[], None] | None = None) -> list[str]:
     """Wait for every service to exit; at the first failure give the rest FAILURE_GRACE_S to end by
-    themselves, then stop them. Returns the services that failed (none: all exited 0)."""
+    themselves, then stop them. Returns the services that failed (none: all exited 0).
+    `once_running` is called once the plant is past tick 0 (every service has started by then)."""
     while True:
+        if once_running is not None and services.tick > 0:
+            once_running()
+            once_running = None
         if services.failed():
             deadline = time.monotonic() + FAILURE_GRACE_S
             while services.running() and time.monotonic() < deadline:
@@ -271,18 +275,23 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
     with tempfile.TemporaryDirectory(prefix="ctm-run-") as scratch:
         spec = Path(scratch) / "scenario.json"
         spec.write_bytes(to_json(scenario))
-        if key_file is None:
+        own_key = key_file is None
+        if own_key:
             key_file = Path(scratch) / "run.key"
             write_key(key_file)
         argv = commands(spec, run_id, mcap, endpoint, peer_timeout, key_file, live, rt_priority)
-        services, failed, caught = supervised(lambda: Services(argv, Path(scratch)), run_id, scenario.steps, progress)
+        # Once every service has read it, the run's own key leaves the disk: a launcher killed
+        # with SIGKILL (which no handler sees) cannot leave it behind in its scratch directory.
+        forget_key = (lambda: key_file.unlink(missing_ok=True)) if own_key else None
+        services, failed, caught = supervised(lambda: Services(argv, Path(scratch)), run_id, scenario.steps, progress,
+                                              forget_key)
         report = failure_report(services, failed) if services else ""
         codes = {name: services.returncode(name) for name in failed}
     return msgspec.structs.replace(outcome(mcap, report, codes, caught), rss_mb=services.rss_mb if services else {})
 
 
 def supervised(start: Callable[[], Where], run_id: str, steps: int,
-               progress: bool) -> tuple[Where | None, list[str], list[int]]:
+               progress: bool, once_running: Callable[[], None] | None = None) -> tuple[Where | None, list[str], list[int]]:
     """Start the services, show the bar, wait for them (stopping the rest at the first failure), and
     stop them all when done or when SIGTERM or Ctrl-C comes. Returns them (None if stopped before
     they all started), those that failed, and the signal that stopped the run, if one did."""
@@ -291,7 +300,7 @@ def supervised(start: Callable[[], Where], run_id: str, steps: int,
         try:
             services = start()
             with progress_bar(progress, run_id, steps) as show:
-                failed = supervise(services, show)
+                failed = supervise(services, show, once_running)
         except KeyboardInterrupt:
             pass
         finally:

@@ -63,6 +63,13 @@ class Drive(ABC):
     def __init__(self, scenario: Scenario) -> None:
         self.period = scenario.period
 
+    @classmethod
+    def check_options(cls, options: dict[str, object]) -> None:
+        """Refuse, with a ScenarioError naming the option, what the scenario's `[plant.options]`
+        holds that this drive cannot take. Called where the run starts, before any drive opens
+        (so a typo is one line, not a plant that fails later); by default every table passes and
+        the constructor checks its own settings."""
+
     def enable(self) -> None:
         """Make the drive ready to take torques: before tick 0, and when re-armed after the safe state."""
 

@@ -191,12 +191,20 @@ def describe(name: str) -> Description:
 def load_robot(name: str) -> Robot:
     """A robot by registry name or by URDF path, as a Pinocchio model with its locked joints fixed."""
     d = describe(name)
-    model = pin.buildModelFromXML(d.urdf)
+    try:
+        model = pin.buildModelFromXML(d.urdf)
+    except (RuntimeError, ValueError) as err:  # Pinocchio's parser says what it could not read
+        raise ValueError(f"{name}: not a URDF Pinocchio can read: {err}") from None
     if d.locked:
         q_ref = pin.neutral(model)
         for joint, angle in d.locked.items():
             q_ref[model.joints[model.getJointId(joint)].idx_q] = angle
         model = pin.buildReducedModel(model, [model.getJointId(j) for j in d.locked], q_ref)
+    if model.nv == 0:
+        raise ValueError(f"{name}: the URDF has no movable joint")
+    if model.nq != model.nv:
+        raise ValueError(f"{name}: only revolute and prismatic joints are supported (the URDF has "
+                         f"{model.nq} position and {model.nv} velocity coordinates)")
     return Robot(d.name, model, pin.neutral(model) if d.home is None else d.home)
 
 

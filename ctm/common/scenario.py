@@ -22,6 +22,7 @@ from msgspec import Meta
 # msgspec has no "finite" constraint: bounding by the largest float refuses inf, and NaN fails
 # every comparison, so it is refused by any bound.
 _BIG = sys.float_info.max
+MAX_FILE_BYTES = 1_000_000  # a scenario is a page of TOML; anything this large is another file
 Finite = Annotated[float, Meta(ge=-_BIG, le=_BIG)]
 Positive = Annotated[float, Meta(gt=0.0, le=_BIG)]
 NonNegative = Annotated[float, Meta(ge=0.0, le=_BIG)]
@@ -68,7 +69,8 @@ class Disturbance(Spec):
     kind: Literal["none", "constant", "step", "sinusoids", "noise"] = "none"
     magnitude: NonNegativePerJoint = 0.0
     start: NonNegative = 0.0  # step: onset time [s]
-    frequencies: list[Positive] = msgspec.field(default_factory=lambda: [0.5, 1.3, 2.9])  # sinusoids [Hz]
+    frequencies: Annotated[list[Positive], Meta(min_length=1)] = msgspec.field(
+        default_factory=lambda: [0.5, 1.3, 2.9])  # sinusoids [Hz]
     bandwidth: Positive = 5.0  # noise: low-pass cut-off [Hz]
     seed: Annotated[int, Meta(ge=0)] = 0  # NumPy's generators take no negative seed
 
@@ -114,6 +116,7 @@ class Clock(Spec):
     # lockstep: ticks between Torque k and its application (the gain check's matrices grow with it);
     # realtime is always 1
     delay: Annotated[int, Meta(ge=0, le=100)] = 0
+    allow_long: bool = False  # run even a scenario whose ticks take more than a GB of memory before tick 0
 
 
 class Gateway(Spec):
@@ -146,7 +149,7 @@ class Outcome(Spec):
 
 
 class Scenario(Spec):
-    name: str = "custom"
+    name: Annotated[str, Meta(min_length=1, max_length=100)] = "custom"  # names its logs and run ids
     description: str = ""
     robot: str = "two-link"
     duration: Positive = 5.0  # [s]
@@ -200,7 +203,7 @@ def _read(source: str) -> tuple[str, dict]:
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():
             raise ScenarioError(f"{source}: no such scenario file")
-        text = path.read_text()
+        text = _text_of(path)
     elif source in builtin_names():
         text = importlib.resources.files("ctm.scenarios").joinpath(f"{source}.toml").read_text()
     else:
@@ -209,6 +212,18 @@ def _read(source: str) -> tuple[str, dict]:
         return source, tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"{source}: not valid TOML: {err}") from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: not a scenario: its tables or arrays are nested too deep to read") from None
+
+
+def _text_of(path: Path) -> str:
+    if path.stat().st_size > MAX_FILE_BYTES:
+        raise ScenarioError(f"{path}: {path.stat().st_size} bytes is not a scenario (at most {MAX_FILE_BYTES})")
+    try:
+        return path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ScenarioError(f"{path}: not UTF-8 text (TOML files are UTF-8): byte {err.start} is "
+                            f"{path.read_bytes()[err.start:err.start + 1]!r}") from None
 
 
 def parse_value(text: str) -> object:

@@ -151,10 +151,28 @@ def validate(scenario: Scenario) -> None:
     wrong length, gains that fail the stability check …) surfaces before anything starts. The
     drive's own side is checked by `ctm.services.gateway.drives.check`."""
     robot = robot_of(scenario)
+    check_size(scenario, robot.dof)
     controller_of(scenario, robot)
     physics_of(scenario, robot, "pinocchio")  # the simulators' fields, whichever drive runs
     sensors_of(scenario, robot.dof)
-    for table, field in (("plant", "safe_stiffness"), ("plant", "safe_damping"), ("sensors", "tachometer_noise"),
-                         ("gateway", "torque_limit"), ("disturbance", "magnitude")):
+    for table, field in PER_JOINT_FIELDS:
         if (value := getattr(getattr(scenario, table), field)) is not None:
             per_joint(value, robot.dof, f"{table}.{field}")
+
+
+# Per-joint fields that the controller's and the plant's builders may not read in every scenario
+# (an offset beside a target, a tachometer's noise without CV): each is checked all the same.
+PER_JOINT_FIELDS = (("plant", "safe_stiffness"), ("plant", "safe_damping"), ("sensors", "tachometer_noise"),
+                    ("gateway", "torque_limit"), ("disturbance", "magnitude"), ("trajectory", "offset"),
+                    ("trajectory", "target"), ("trajectory", "time_constant"), ("initial", "q"), ("initial", "dq"),
+                    ("mismatch", "inertia_scale"), ("mismatch", "viscous"), ("mismatch", "coulomb"))
+LONG_RUN_BYTES = 1e9
+BYTES_PER_JOINT_TICK = 80  # what a run holds per joint and tick before tick 0: reference, disturbance, noise
+
+
+def check_size(scenario: Scenario, dof: int) -> None:
+    """Refuse a scenario whose precomputed ticks would not fit in a reasonable memory, unless asked."""
+    need = scenario.steps * dof * BYTES_PER_JOINT_TICK
+    if need > LONG_RUN_BYTES and not scenario.clock.allow_long:
+        raise ScenarioError(f"duration: {scenario.duration:g} s at {scenario.clock.rate:g} Hz is {scenario.steps} ticks, "
+                            f"about {need / 1e9:.1f} GB of memory before tick 0 (set clock.allow_long=true to run it)")

@@ -8,6 +8,7 @@ by a signal.
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Callable, Optional
@@ -36,7 +37,16 @@ ConnectOpt = Annotated[Optional[list[str]], typer.Option("--connect", help="Zeno
 ListenOpt = Annotated[Optional[list[str]], typer.Option("--listen", help="Zenoh endpoint to listen on, repeatable")]
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="Zenoh JSON5 config (default: $ZENOH_CONFIG, "
                                                                       "else a loopback peer)")]
-TimeoutOpt = Annotated[float, typer.Option("--peer-timeout", help="seconds to wait for the run's other services")]
+def finite_seconds(value: float) -> float:
+    """A wait in seconds: finite and positive (a NaN would compare as never expired)."""
+    if not math.isfinite(value) or value <= 0:
+        raise typer.BadParameter(f"{value}: expected a finite number of seconds > 0")
+    return value
+
+
+TimeoutOpt = Annotated[float, typer.Option("--peer-timeout", callback=finite_seconds,
+                                           help="seconds to wait for the run's other services")]
+LiveOpt = Annotated[Optional[int], typer.Option(min=1, max=65535, help="serve the run to Foxglove on this WebSocket port")]
 KeyOpt = Annotated[Optional[Path], typer.Option(
     "--key-file", envvar="CTM_KEY_FILE", help="the run's secret key: the same file for its plant, controller and "
                                               "recorder (`ctm key --out FILE` makes one)")]
@@ -128,7 +138,7 @@ def recorder(scenario: ScenarioArg, run: RunOpt,
              set_: SetOpt = None, connect: ConnectOpt = None,
              listen: ListenOpt = None, config: ConfigOpt = None, key_file: KeyOpt = None,
              peer_timeout: TimeoutOpt = 10.0,
-             live: Annotated[Optional[int], typer.Option(help="serve the run to Foxglove on this WebSocket port")] = None,
+             live: LiveOpt = None,
              ) -> None:
     """The recorder: everything the run publishes into one MCAP (and, with --live, to Foxglove)."""
     from ctm.services.recorder.service import main

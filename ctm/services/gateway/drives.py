@@ -90,6 +90,8 @@ def guarded(what: str, call: Callable[[], T], timeout: float | None = None) -> T
 def _caught(what: str, call: Callable[[], T]) -> T:
     try:
         return call()
+    except ScenarioError:  # the drive's own word on the scenario: already one line naming the field
+        raise
     except BaseException as err:  # a user's module may raise anything, exit, or be interrupted while it loads
         raise DriveError(f"{what}: {type(err).__name__}: {err}") from None
 
@@ -111,6 +113,7 @@ def check(scenario: Scenario) -> type:
     cls = drive_class(name)
     if problems := unfit(cls, scenario, name):
         raise DriveError("; ".join(problems))
+    guarded(f"plant.options: drive {name!r} failed checking them", lambda: cls.check_options(scenario.plant.options))
     return cls
 
 

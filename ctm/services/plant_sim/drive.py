@@ -15,7 +15,7 @@ from typing import ClassVar
 import numpy as np
 
 from ctm.common.drive import Drive, GroundTruth, Reading
-from ctm.common.scenario import Scenario, per_joint
+from ctm.common.scenario import Scenario, ScenarioError, per_joint
 from ctm.common.setup import disturbance_of, physics_of, robot_of, sensors_of
 
 
@@ -38,6 +38,11 @@ class Simulator(Drive):
         self.joints = self.nominal.joint_names
         self.torque_limit = self.nominal.torque_limit
         self.k = 0
+
+    @classmethod
+    def check_options(cls, options: dict[str, object]) -> None:
+        if options:  # a simulator's settings are the scenario's own fields
+            raise ScenarioError(f"plant.options: drive {cls.engine} takes no options, got {', '.join(sorted(options))}")
 
     def read(self) -> Reading:
         dq = None if self.tachometer is None else self.tachometer.read(self.physics.dq)

@@ -18,6 +18,7 @@ from ctm.runtime.log import LogWriter, read_log
 from ctm.runtime.runkey import write_key
 from ctm.services.gateway.drives import DriveError, check, drive_class, listing
 from ctm.services.recorder.service import Recording
+from loaded import LOADED, RATE_HZ, sets
 
 ROOT = Path(__file__).resolve().parent.parent
 TESTS = Path(__file__).resolve().parent
@@ -48,11 +49,12 @@ def test_the_docs_example_drive_runs_a_realtime_run_as_written(tmp_path: Path) -
     realtime paper-2link; `ctm evaluate` reads its log and says why there is no velocity error."""
     (tmp_path / "toyarm.py").write_text(first_python_block(ROOT / "docs" / "drives.md"))
     assert len(first_python_block(ROOT / "docs" / "drives.md").splitlines()) < 60
-    run = ctm("run", "paper-2link", "--mode", "realtime", "--set", "duration=3", "--drive", "toyarm:ToyArm",
+    run = ctm("run", "paper-2link", "--mode", "realtime", *sets("duration=3", *LOADED), "--drive", "toyarm:ToyArm",
               "--out", str(tmp_path / "runs"), "--json", cwd=tmp_path)
     result = ran_to_its_end(run)
     log = read_log(Path(result["mcap"]))
-    assert log.complete and log.counts["truth"] == 0 and log.trace.ticks >= 2900  # realtime may drop a few
+    steps = 3 * RATE_HZ
+    assert log.complete and log.counts["truth"] == 0 and log.trace.ticks >= 0.95 * steps  # realtime may drop a few
     start = next(e for e in log.events if e["kind"] == "start")
     assert start["channels"] == ["state", "torque", "telemetry"]
     # The toy arm is the controller's own nominal model without a disturbance: it tracks closely.

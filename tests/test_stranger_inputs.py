@@ -32,6 +32,13 @@ def refused(*args: str, cwd: Path | None = None) -> str:
     return lines[0]
 
 
+def usage_refused(*args: str) -> str:
+    """A command-line option out of its range: Typer's usage error (exit 2), naming the option."""
+    result = CliRunner().invoke(app, list(args))
+    assert result.exit_code == 2 and "Traceback" not in result.output, result.output
+    return " ".join(result.stderr.translate(str.maketrans("", "", "│╭╮╰╯─")).split())
+
+
 def scenario_file(tmp_path: Path, name: str, data: bytes) -> str:
     path = tmp_path / name
     path.write_bytes(data)
@@ -68,12 +75,13 @@ def test_a_scenario_field_that_cannot_work_is_named(sets: list[str], says: str) 
 
 
 def test_a_port_out_of_range_is_refused() -> None:
-    assert "70000" in refused("run", "paper-2link", "--live", "70000")
+    assert "Invalid value for '--live': Input should be less than or equal to 65535" in usage_refused(
+        "run", "paper-2link", "--live", "70000")
 
 
 def test_a_wait_that_is_not_a_number_of_seconds_is_refused() -> None:
-    assert "nan: expected a finite number of seconds > 0" in refused(
-        "serve", "plant", "paper-2link", "--run", "x", "--peer-timeout", "nan")
+    assert "--peer-timeout" in (said := usage_refused("serve", "plant", "paper-2link", "--run", "x", "--peer-timeout",
+                                                      "nan")) and "nan: expected a finite number of seconds > 0" in said
 
 
 def test_a_campaign_too_large_to_plan_says_how_large(tmp_path: Path) -> None:

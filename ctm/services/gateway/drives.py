@@ -54,7 +54,8 @@ def drive_class(name: str) -> type:
                      IMPORT_TIMEOUT_S)
     cls = getattr(module, class_name, None)
     if not isinstance(cls, type):
-        raise DriveError(f"plant.drive: {target}: module {module_name} has no class {class_name}")
+        raise DriveError(f"plant.drive: cannot load drive {name!r} ({target}): module {module_name} has no class "
+                         f"{class_name}")
     if not issubclass(cls, Drive):
         raise DriveError(f"plant.drive: {target} is not a Drive: subclass ctm.drive.Drive (docs/drives.md)")
     if missing := missing_members(cls):

@@ -23,8 +23,8 @@ import dask
 from distributed import LocalCluster
 from rich.console import Console
 
-from ctm.apps.campaign import Outcome, execute_all, load_campaign
-from ctm.apps.pool import Local, Where, default_workers
+from ctm.apps.campaign import RunRecord, execute_all, load_campaign
+from ctm.apps.pool import Local, Workers, default_workers
 from ctm.apps.cluster import RESOURCE, Cluster
 
 
@@ -35,7 +35,7 @@ def campaign_file(folder: Path, runs: int, seconds: float) -> Path:
     return path
 
 
-def timed_round(spec: Path, out: Path, where: Where) -> tuple[float, list[Outcome]]:
+def timed_round(spec: Path, out: Path, where: Workers) -> tuple[float, list[RunRecord]]:
     runs = load_campaign(str(spec)).runs
     start = time.perf_counter()
     outcomes = execute_all(runs, out / "runs", where, Console(stderr=True, quiet=True))
@@ -51,13 +51,13 @@ def main() -> None:
     args = parser.parse_args()
     backend = "inproc" if args.inproc else "zenoh"
     slots = default_workers(backend)
-    figures: dict[str, list[tuple[float, list[Outcome]]]] = {"local": [], "cluster": []}
+    figures: dict[str, list[tuple[float, list[RunRecord]]]] = {"local": [], "cluster": []}
     # As the README starts workers: not daemonic, so that the runs go to processes of their own.
     with tempfile.TemporaryDirectory() as tmp, dask.config.set({"distributed.worker.daemon": False}), \
             LocalCluster(n_workers=1, threads_per_worker=slots, resources={RESOURCE: slots},
                          dashboard_address=":0") as cluster:
         spec = campaign_file(Path(tmp), args.runs, args.seconds)
-        ways: dict[str, Where] = {"local": Local(backend, slots),
+        ways: dict[str, Workers] = {"local": Local(backend, slots),
                                   "cluster": Cluster(cluster.scheduler_address, backend)}
         for i in range(args.rounds):
             for name, where in ways.items():
@@ -65,7 +65,7 @@ def main() -> None:
     report(figures, backend, slots, args)
 
 
-def report(figures: dict[str, list[tuple[float, list[Outcome]]]], backend: str, slots: int, args) -> None:
+def report(figures: dict[str, list[tuple[float, list[RunRecord]]]], backend: str, slots: int, args) -> None:
     print(f"paper-2link campaigns of {args.runs} runs × {args.seconds:g} s, {backend}, {slots} runs at a time, "
           f"{args.rounds} rounds alternating:")
     rates = {}

@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 from ctm.common.scenario import load_scenario
-from ctm.apps.campaign import Outcome
+from ctm.apps.campaign import RunRecord
 from ctm.apps.pool import Run
 from results import a_result
 from ctm.apps.reproduce import TABLES, family_tables, paper_table
 
 
-def outcome(method: str, metrics: dict, kind: str = "sinusoids", seed: int = 0) -> Outcome:
+def outcome(method: str, metrics: dict, kind: str = "sinusoids", seed: int = 0) -> RunRecord:
     scenario = load_scenario("paper-2link", [f"control.method={method}", f"disturbance.kind={kind}"])
     run = Run(f"{method}-{kind}-{seed}", {"seed": seed}, (), scenario)
-    return Outcome(run, "done", a_result(method=method, **metrics))
+    return RunRecord(run, "done", a_result(method=method, **metrics))
 
 
 def test_table_one_gives_the_papers_reductions_and_ours_both_ways() -> None:

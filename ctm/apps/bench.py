@@ -38,7 +38,6 @@ if TYPE_CHECKING:
 Runner = Callable[[Scenario, Path], RunResult]  # a realtime run, as ctm.apps.launch.run_distributed gives it
 
 PARTS = ("core", "loop", "lockstep")
-OLD_RK4_ABA_CALLS = 16  # ABA calls per tick of the plant's integrator before issue 12: RK4, 4 sub-steps
 
 
 def percentiles(values_ns: list[int] | np.ndarray, quantiles: tuple[str, ...] = ("p50", "p99")) -> dict:
@@ -89,9 +88,8 @@ def core(scenario: Scenario) -> dict:
 
 
 def bare_plant_calls(drive: Drive) -> Callable[[], int]:
-    """The time [ns] of the bare library calls of one plant tick at the drive's current state."""
-    import pinocchio as pin
-
+    """The time [ns] of the bare library calls of one plant tick at the drive's current state: MuJoCo's
+    mj_step, or those of the Pinocchio plant's ETDRK4 (RigidBodyPlant.library_calls)."""
     physics = drive.physics
     if drive.engine == "mujoco":
         import mujoco
@@ -104,16 +102,13 @@ def bare_plant_calls(drive: Drive) -> Callable[[], int]:
             mujoco.mj_step(model, twin, nstep=physics.substeps)
             return time.perf_counter_ns() - started
         return mj_steps
-    model = physics.robot.model
-    data = model.createData()
+    tau = np.zeros(drive.nominal.dof)
 
-    def aba_calls() -> int:
-        q, dq, tau = physics.q, physics.dq, np.zeros(model.nv)
+    def library_calls() -> int:
         started = time.perf_counter_ns()
-        for _ in range(OLD_RK4_ABA_CALLS):
-            pin.aba(model, data, q, dq, tau)
+        physics.library_calls(tau)
         return time.perf_counter_ns() - started
-    return aba_calls
+    return library_calls
 
 
 def authentication_cost(rounds: int = 20000) -> dict:

@@ -46,7 +46,7 @@ from ctm.common.statistics import dotted, flatten, group, joint_column, spread
 from ctm.common.result import RunResult, as_dict
 from ctm.runtime.output import done, err_console, fail
 from ctm.apps.evaluate import evaluate_log
-from ctm.apps.pool import Local, Pool, Run, Where, default_workers, mcap_path, one_line
+from ctm.apps.pool import Local, Pool, Run, Workers, default_workers, mcap_path, one_line
 from ctm.runtime.log import LogError
 from ctm.apps.tables import ROWS
 
@@ -183,7 +183,7 @@ def check_plot(plot: Plot, axes: dict[str, list], source: str) -> None:
 # ------------------------------------------------------------------------------------- execute
 
 @dataclass
-class Outcome:
+class RunRecord:
     run: Run
     status: str  # "done", "reused", "failed" or "not run"
     result: RunResult | None = None
@@ -191,7 +191,7 @@ class Outcome:
     seconds: float = 0.0
 
 
-def reuse(run: Run, out_dir: Path, console: Console) -> Outcome | None:
+def reuse(run: Run, out_dir: Path, console: Console) -> RunRecord | None:
     """The outcome of a run whose MCAP is already complete and whole, evaluated from that MCAP.
 
     Any other MCAP is run again. A damaged one (not cut off but not read whole either) is first set
@@ -206,7 +206,7 @@ def reuse(run: Run, out_dir: Path, console: Console) -> Outcome | None:
         damage = err.damage
     else:
         if log.complete and not log.problems and result.outcome != "aborted":  # cut short or aborted: again
-            return Outcome(run, "reused", result)
+            return RunRecord(run, "reused", result)
         damage = log.problems
     if damage:
         aside = set_aside(path)
@@ -231,7 +231,7 @@ def progress_bar(console: Console) -> Progress:
 
 
 
-def where_of(backend: str, workers: int | None, scheduler: str | None) -> Where:
+def where_of(backend: str, workers: int | None, scheduler: str | None) -> Workers:
     """This machine's process pool, or the Dask cluster behind `scheduler`."""
     if scheduler is None:
         return Local(backend, workers or default_workers(backend))
@@ -240,14 +240,14 @@ def where_of(backend: str, workers: int | None, scheduler: str | None) -> Where:
     return Cluster(scheduler, backend, workers)
 
 
-def execute_all(runs: Sequence[Run], out_dir: Path, where: Where, console: Console | None = None) -> list[Outcome]:
+def execute_all(runs: Sequence[Run], out_dir: Path, where: Workers, console: Console | None = None) -> list[RunRecord]:
     """Every run not yet complete in `out_dir`, as many at a time as `where` takes; outcomes in the
     order of `runs`.
 
     On Ctrl-C (or SIGTERM) no further run starts, the running ones end, and the outcomes so far
     are returned with the rest "not run", so that the caller still writes what is done."""
     unique = list({run.run_id: run for run in runs}.values())  # studies may share a run
-    outcomes: dict[str, Outcome] = {}
+    outcomes: dict[str, RunRecord] = {}
     with where.open(out_dir) as pool, progress_bar(console or err_console) as bar:
         checking = bar.add_task("checking existing logs", total=len(unique), running=0, failed=0)
         for run in unique:
@@ -277,19 +277,19 @@ def execute_all(runs: Sequence[Run], out_dir: Path, where: Where, console: Conso
                               "starting no other; rerun the same command to resume")
             pool.shutdown()
             outcomes.update({run.run_id: finish(run, future, pool) for future, run in pending.items()})
-    return [outcomes.get(run.run_id, Outcome(run, "not run")) for run in runs]
+    return [outcomes.get(run.run_id, RunRecord(run, "not run")) for run in runs]
 
 
-def finish(run: Run, future: Future, pool: Pool) -> Outcome:
+def finish(run: Run, future: Future, pool: Pool) -> RunRecord:
     try:
         result, error, seconds = pool.collect(run, future.result())
     except KeyboardInterrupt:  # Ctrl-C reached the worker too
-        return Outcome(run, "not run", error="interrupted")
+        return RunRecord(run, "not run", error="interrupted")
     except Exception as err:  # the worker itself died (BrokenProcessPool, KilledWorker), or its MCAP did not arrive
-        return Outcome(run, "failed", error=one_line(err))
+        return RunRecord(run, "failed", error=one_line(err))
     if result and result.outcome == "aborted":  # it has a log, but not of the whole run: a failure
-        return Outcome(run, "failed", result, result.reason, seconds)
-    return Outcome(run, "done" if result else "failed", result, error, seconds)
+        return RunRecord(run, "failed", result, result.reason, seconds)
+    return RunRecord(run, "done" if result else "failed", result, error, seconds)
 
 
 # -------------------------------------------------------------------------------------- results
@@ -297,7 +297,7 @@ def finish(run: Run, future: Future, pool: Pool) -> Outcome:
 MACHINE_FIGURES = ("rss_mb",)  # what a run measured of the machine, not of the experiment: not in results.csv
 
 
-def rows_of(campaign: Campaign, outcomes: Sequence[Outcome]) -> list[dict]:
+def rows_of(campaign: Campaign, outcomes: Sequence[RunRecord]) -> list[dict]:
     """One flat row per run: id, status, grid values, then every metric per joint."""
     return [{"run_id": o.run.run_id, "status": o.status, "error": o.error, "seconds": round(o.seconds, 2),
              **{c: o.run.values[c] for c in campaign.columns},
@@ -354,7 +354,7 @@ def write_summary(campaign: Campaign, rows: Sequence[dict], out: Path, figures: 
     return path
 
 
-def write_results(campaign: Campaign, outcomes: Sequence[Outcome], out: Path) -> list[Path]:
+def write_results(campaign: Campaign, outcomes: Sequence[RunRecord], out: Path) -> list[Path]:
     from ctm.apps.report import plot_metric
 
     out.mkdir(parents=True, exist_ok=True)
@@ -368,7 +368,7 @@ def write_results(campaign: Campaign, outcomes: Sequence[Outcome], out: Path) ->
     return [write_csv(rows, out / "results.csv"), write_summary(campaign, rows, out, figures), *figures]
 
 
-def run_campaign(campaign: Campaign, out: Path, where: Where) -> list[Outcome]:
+def run_campaign(campaign: Campaign, out: Path, where: Workers) -> list[RunRecord]:
     outcomes = execute_all(campaign.runs, out / "runs", where)
     write_results(campaign, outcomes, out)
     return outcomes

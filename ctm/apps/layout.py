@@ -17,6 +17,7 @@ from typing import Annotated, Optional
 import typer
 
 from ctm.runtime.log import LogError, read_log, topic
+from ctm.runtime.output import fail
 from ctm.runtime.views import VIEW_TOPICS
 
 TEMPLATE: dict = json.loads(files("ctm.apps").joinpath("layout.json").read_text())
@@ -86,8 +87,6 @@ def command(
         try:
             found, topics = log_topics(log)
         except LogError as err:
-            from ctm.cli import fail  # cli imports this module: import at call time
-
             fail(str(err))
         joints = joints or found
     text = json.dumps(layout(joints or DEFAULT_JOINTS, topics), indent=1, ensure_ascii=False) + "\n"

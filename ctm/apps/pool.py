@@ -1,6 +1,6 @@
 """Where a campaign's runs go: one run attempted in a worker (in process, or over Zenoh), and the
 pools that hold the workers: this machine's processes (`Local`), or a Dask cluster (ctm.apps.cluster)
-behind the same `Where` and `Pool` protocols."""
+behind the same `Workers` and `Pool` protocols."""
 
 from __future__ import annotations
 
@@ -113,7 +113,7 @@ class Pool(Protocol):
         """Wait for the runs that are running; start no other."""
 
 
-class Where(Protocol):
+class Workers(Protocol):
     """A kind of pool, named in reports (`str`)."""
 
     def open(self, out_dir: Path) -> AbstractContextManager[Pool]: ...

@@ -17,8 +17,9 @@ from typing import Annotated, Optional, Sequence
 import typer
 
 from ctm.common.statistics import group, reduction, spread
-from ctm.apps.campaign import (Campaign, Outcome, SchedulerOption, Where, WorkersOption, execute_all, load_campaign, refuse,
-                          where_of, write_results)
+from ctm.apps.campaign import (Campaign, RunRecord, SchedulerOption, WorkersOption, execute_all, load_campaign, refuse,
+                               where_of, write_results)
+from ctm.apps.pool import Workers
 from ctm.runtime.log import read_log
 from ctm.runtime.output import done
 from ctm.apps.report import METRIC_LABELS, markdown_table, plot_traces
@@ -95,12 +96,12 @@ def percent(value: float, loss: bool) -> str:
     return f"**{value:+.0f} %**" if loss else f"{value:+.0f} %"
 
 
-def by_method(outcomes: Sequence[Outcome], metric: str) -> dict[str, list[float]]:
+def by_method(outcomes: Sequence[RunRecord], metric: str) -> dict[str, list[float]]:
     return {o.run.scenario.control.method: getattr(o.result, metric) for o in outcomes
             if o.status in OK and getattr(o.result, metric) is not None}
 
 
-def paper_table(table: PaperTable, outcomes: Sequence[Outcome]) -> tuple[str, list[Loss]]:
+def paper_table(table: PaperTable, outcomes: Sequence[RunRecord]) -> tuple[str, list[Loss]]:
     """Rows per method (paper, ours), then PM's reduction against each of the paper's other methods,
     both ways: 1 − PM/other (the paper's reading) and other/PM − 1."""
     ours = by_method(outcomes, table.metric)
@@ -126,7 +127,7 @@ def paper_table(table: PaperTable, outcomes: Sequence[Outcome]) -> tuple[str, li
     return f"### {table.title}\n\n{markdown_table(header, rows)}", losses
 
 
-def family_tables(outcomes: Sequence[Outcome]) -> tuple[str, list[Loss]]:
+def family_tables(outcomes: Sequence[RunRecord]) -> tuple[str, list[Loss]]:
     """Per metric: a row per disturbance family and joint, a column per method (mean ± std over
     the seeds), PM's reduction against OB, and the methods that beat PM there."""
     runs = [{"kind": o.run.scenario.disturbance.kind, "method": o.run.scenario.control.method,
@@ -151,7 +152,7 @@ def family_tables(outcomes: Sequence[Outcome]) -> tuple[str, list[Loss]]:
     return "\n".join(text), losses
 
 
-def figures(campaigns: dict[str, list[Outcome]], out: Path) -> list[Path]:
+def figures(campaigns: dict[str, list[RunRecord]], out: Path) -> list[Path]:
     """Fig. 4 (2-link: PM and OB) and Fig. 7 (panda6: PM, CV, OB) in the paper's style."""
     written = []
     for prefix, name, methods in (("fig4-", "paper-table1", ("PM", "OB")), ("fig7-", "paper-tables34", ("PM", "CV", "OB"))):
@@ -162,8 +163,8 @@ def figures(campaigns: dict[str, list[Outcome]], out: Path) -> list[Path]:
     return written
 
 
-def write_reproduction(campaigns: dict[str, Campaign], outcomes: dict[str, list[Outcome]], out: Path,
-                       seconds: float, where: Where) -> Path:
+def write_reproduction(campaigns: dict[str, Campaign], outcomes: dict[str, list[RunRecord]], out: Path,
+                       seconds: float, where: Workers) -> Path:
     sections, losses = [], []
     for table in TABLES:
         text, found = paper_table(table, outcomes[table.campaign])
@@ -185,7 +186,7 @@ def write_reproduction(campaigns: dict[str, Campaign], outcomes: dict[str, list[
         "## What the paper left out: disturbance families and seeds\n",
         campaigns["paper-disturbances"].description + "\n", family_text,
         "Plots and per-cell tables: [paper-disturbances/summary.md](paper-disturbances/summary.md).\n",
-        f"## Where PM loses ({len(losses)})\n", *(loss.line() for loss in losses), "",
+        f"## Workers PM loses ({len(losses)})\n", *(loss.line() for loss in losses), "",
     ]
     if failed:
         lines += ["## Runs that failed\n", *(f"- {o.run.run_id}: {o.status} {o.error}" for o in failed), ""]
@@ -194,7 +195,7 @@ def write_reproduction(campaigns: dict[str, Campaign], outcomes: dict[str, list[
     return path
 
 
-def reproduce(out: Path, seeds: int | None, where: Where) -> tuple[Path, list[Outcome]]:
+def reproduce(out: Path, seeds: int | None, where: Workers) -> tuple[Path, list[RunRecord]]:
     """Run the three studies in one pool (shared runs once) and write every result under `out`."""
     start = time.monotonic()
     campaigns = {name: load_campaign(name, seeds=seeds if name == "paper-disturbances" else None)

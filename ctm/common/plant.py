@@ -111,6 +111,22 @@ class RigidBodyPlant:
             q, dq = self._integrate(q, dq, tau, self._h, MAX_HALVINGS)
         self.q, self.dq = q, dq
 
+    def library_calls(self, tau: np.ndarray) -> None:
+        """Only the library calls of one tick at the current state, in the integrator's order:
+        per substep Pinocchio's CRBA, LAPACK's dsygv, BLAS's dsymm, the φ-functions (scipy's hyp1f1)
+        and Pinocchio's ABA four times (no step halved). `ctm bench` times it as the floor under
+        the plant's own Python."""
+        model, data, *_, slope = self._constants
+        scaled, at = self._scaled
+        q, v = self.q, self.dq
+        for _ in range(self.substeps):
+            mass = pin.crba(model, data, q)
+            lam, modes, _ = lapack.dsygv(slope, mass, uplo="U")
+            blas.dsymm(1.0, mass, modes)
+            scaled @ phi_rows(at * lam)
+            for _ in range(4):
+                pin.aba(model, data, q, v, tau)
+
     def _integrate(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, h: float,
                    halvings: int) -> tuple[np.ndarray, np.ndarray]:
         q1, dq1, error = self._step(q, dq, tau, h)

@@ -140,7 +140,7 @@ class Plant(Spec):
     options: dict[str, object] = {}  # the drive's own settings (a CAN channel, node ids, …), checked by it
 
 
-class Outcome(Spec):
+class OutcomeLimits(Spec):
     """Above these, a run that went to its end is `degraded` rather than `ok` (common/outcome.py)."""
 
     max_miss_share: NonNegative = 0.01  # deadline misses per tick
@@ -163,7 +163,7 @@ class Scenario(Spec):
     clock: Clock = Clock()
     gateway: Gateway = Gateway()
     plant: Plant = Plant()
-    outcome: Outcome = Outcome()
+    outcome: OutcomeLimits = OutcomeLimits()
 
     def __post_init__(self) -> None:
         if not 1 <= self.duration * self.clock.rate <= MAX_TICKS:

@@ -21,6 +21,7 @@ from typing import Iterator, Sequence
 
 import pytest
 
+from loaded import LOADED, RATE_HZ
 from ctm.runtime.log import read_log
 from test_agent import (CTM, DEPLOY, listed, logs, none_left, placed_run, serving, start, terminate, ticking,
                         wait_for_agents)
@@ -100,22 +101,21 @@ def test_a_placed_realtime_run_across_hosts_counts_its_misses_and_brings_its_log
     net, _ = hosts
     out = tmp_path / "runs"
     run = subprocess.run([*placed_run(net.endpoint("desk"), out, "plant=drive=true,controller=ctl,recorder=hub",
-                                      prefix=net.prefix("desk")), "paper-panda6", "--mode", "realtime"],
+                                      *LOADED, prefix=net.prefix("desk")), "paper-panda6", "--mode", "realtime"],
                          capture_output=True, text=True, timeout=300)
     result = json.loads(run.stdout)
     # Both cores are shared by four hosts' agents, the router, the loop and the recorder (and in CI
-    # by whatever else runs): 20 misses in a row may trip the watchdog. What must hold is that the
-    # run goes to its end, says how it went (its exit code and outcome agree with its log) and
-    # brings the whole log back.
+    # by whatever else runs), so it runs at the rate of tests/loaded.py; even so the watchdog may
+    # trip. What must hold is that the run goes to its end, says how it went (its exit code and
+    # outcome agree with its log) and brings the whole log back. Its 1 kHz figures are
+    # benchmarks/placed.py's.
     assert run.returncode == (0 if result["outcome"] == "ok" else 3) and result["outcome"] != "aborted", run.stderr
     assert result["placement"] == {"plant": "drive", "controller": "ctl", "recorder": "hub"}
     log = read_log(Path(result["mcap"]))
     end = next(e for e in log.events if e["kind"] == "end")
-    assert Path(result["mcap"]).parent == out and log.complete and end["seq"] == 10_000
+    assert Path(result["mcap"]).parent == out and log.complete and end["seq"] == 10 * RATE_HZ
     assert result["gateway"]["missed"] == end["counts"]["missed"]
     assert (result["outcome"] == "safe-state") == (end["counts"].get("watchdog", 0) > 0)
-    print(f"placed realtime paper-panda6: {result['gateway']['missed']} of 10000 deadlines missed, round trip "
-          f"p50/p99/max {result['rtt_us']['p50']:.0f}/{result['rtt_us']['p99']:.0f}/{result['rtt_us']['max']:.0f} µs")
 
 
 def test_sigterm_to_a_placed_run_leaves_no_service_on_any_host_and_its_log_finalised_here(hosts,

@@ -18,6 +18,7 @@ import pytest
 import zenoh
 
 from ctm.common.messages import CODECS, Event, Torque
+from loaded import LOADED
 from ctm.common.scenario import load_scenario, to_json
 from ctm.apps.launch import Services, free_port
 from ctm.runtime.log import read_log
@@ -109,10 +110,9 @@ def secured_run(tmp_path: Path):
     root = deployment(tmp_path, endpoint)
     router = subprocess.Popen([sys.executable, str(SECURE.parent / "router.py"), str(root / "router.json5"),
                                "--listen", endpoint], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    # The watchdog of test_services: this test's own sessions load the machine, and 20 misses in a
-    # row would trip the default one (then the operator's `ctm arm` would re-arm it, not be refused).
-    scenario = load_scenario("paper-2link", ["duration=15", "clock.mode=realtime", "gateway.watchdog_misses=200",
-                                             "gateway.watchdog_timeout=0.2"])
+    # At a rate and with a watchdog a loaded machine holds (tests/loaded.py): this test's own sessions
+    # load it too, and a tripped watchdog would have the operator's `ctm arm` re-arm it, not be refused.
+    scenario = load_scenario("paper-2link", ["duration=15", "clock.mode=realtime", *LOADED])
     mcap = tmp_path / f"{RUN}.mcap"
     spec = tmp_path / "scenario.json"
     spec.write_bytes(to_json(scenario))

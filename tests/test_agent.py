@@ -152,6 +152,7 @@ def network(tmp_path_factory) -> Iterator[tuple[str, Path]]:
     assert not serving(root), "an agent left a service running when it stopped"
 
 
+@pytest.mark.processes
 def test_agents_are_listed_and_a_placed_run_equals_the_inprocess_run_with_its_log_here(network, tmp_path: Path) -> None:
     endpoint, root = network
     found = {entry["name"]: entry for entry in listed(endpoint)}
@@ -203,6 +204,7 @@ def test_placement_picks_by_name_or_label_and_spreads_what_it_is_not_told() -> N
     assert loop_refusal("a", "recorder", "r", "realtime", ["r/plant"], 1) == ""
 
 
+@pytest.mark.processes
 def test_an_agent_that_is_not_there_is_one_line_naming_those_that_are(network, tmp_path: Path) -> None:
     endpoint, _ = network
     out = subprocess.run(placed_run(endpoint, tmp_path, "plant=nowhere", "duration=0.5"), capture_output=True,
@@ -220,6 +222,7 @@ def refusal(session: zenoh.Session, key: str, payload: bytes | None) -> str:
     return reply.err.payload.to_bytes().decode()
 
 
+@pytest.mark.processes
 def test_an_agent_refuses_malformed_or_unfit_requests_saying_why_and_lives_on(network) -> None:
     endpoint, root = network
     scenario = load_scenario("paper-2link", ["duration=0.5"])
@@ -253,6 +256,7 @@ def test_an_agent_refuses_malformed_or_unfit_requests_saying_why_and_lives_on(ne
     assert not serving(root)
 
 
+@pytest.mark.processes
 def test_ctm_bench_on_agents_measures_the_deployments_loop_and_each_services_memory_there(network) -> None:
     endpoint, _ = network
     run = subprocess.run([*CTM, "bench", "--scenario", "paper-2link", "--seconds", "1", "--json", "--on",
@@ -268,6 +272,8 @@ def test_ctm_bench_on_agents_measures_the_deployments_loop_and_each_services_mem
     assert loop["rtt_us"]["p50"] > 0 and loop["baseline_rtt_us"]["p50"] > 0 and "misses" in loop["verdict"]
 
 
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_a_second_realtime_loop_is_refused_where_the_cores_cannot_hold_it(network, tmp_path: Path) -> None:
     endpoint, root = network
     if shutil.which("taskset") is None:
@@ -280,6 +286,7 @@ def test_a_second_realtime_loop_is_refused_where_the_cores_cannot_hold_it(networ
     assert none_left(root, 30) == []  # the plant it had taken was stopped
 
 
+@pytest.mark.processes
 def test_the_agents_stop_a_placed_run_whose_requester_dies(network, tmp_path: Path) -> None:
     endpoint, root = network
     old = logs(root, "c")
@@ -296,6 +303,8 @@ def test_the_agents_stop_a_placed_run_whose_requester_dies(network, tmp_path: Pa
     assert log.complete and 0 < log.trace.ticks < 60_000
 
 
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_a_drive_known_only_where_the_plant_runs_is_checked_there_and_its_failure_comes_back(
         network, tmp_path: Path) -> None:
     """An agent started where toy_drives.py is (as a drive's module is on the drive's machine only):
@@ -316,6 +325,7 @@ def test_a_drive_known_only_where_the_plant_runs_is_checked_there_and_its_failur
     assert read_log(Path(result["mcap"])).complete and none_left(root, 30) == []
 
 
+@pytest.mark.processes
 def test_an_agent_stopped_mid_run_stops_its_services_and_the_run_says_so(network, tmp_path: Path) -> None:
     endpoint, root = network
     brain = agent("brain", endpoint, root)
@@ -335,6 +345,7 @@ def test_an_agent_stopped_mid_run_stops_its_services_and_the_run_says_so(network
     assert "the controller of run" in [e for e in read_log(mcap).events if e["kind"] == "aborted"][-1]["detail"]
 
 
+@pytest.mark.processes
 def test_sigterm_to_a_local_run_stops_its_services_and_leaves_no_scratch_directory(tmp_path: Path) -> None:
     scratch, out = tmp_path / "tmp", tmp_path / "runs"
     scratch.mkdir()

@@ -97,6 +97,8 @@ def hosts(tmp_path_factory) -> Iterator[tuple[Star, Path]]:
     assert not serving(root)
 
 
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_a_placed_realtime_run_across_hosts_counts_its_misses_and_brings_its_log_back(hosts, tmp_path: Path) -> None:
     net, _ = hosts
     out = tmp_path / "runs"
@@ -118,6 +120,7 @@ def test_a_placed_realtime_run_across_hosts_counts_its_misses_and_brings_its_log
     assert (result["outcome"] == "safe-state") == (end["counts"].get("watchdog", 0) > 0)
 
 
+@pytest.mark.processes
 def test_sigterm_to_a_placed_run_leaves_no_service_on_any_host_and_its_log_finalised_here(hosts,
                                                                                          tmp_path: Path) -> None:
     net, root = hosts
@@ -160,6 +163,7 @@ with zenoh.open(zenoh_config([{net.endpoint('desk', 'tls')!r}], (), {str(root / 
                           timeout=120)
 
 
+@pytest.mark.processes
 def test_in_the_secured_deployment_a_strangers_launch_request_is_refused(tmp_path: Path) -> None:
     with star(["drive", "desk"]) as net, ExitStack() as stack:
         root = deployment(tmp_path, "tls/ROUTER_HOST:7447")  # each host's --connect names its own way there

@@ -10,6 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import zenoh
 
 import ctm
@@ -26,6 +28,7 @@ from test_agent import CTM, assert_metrics_equal, none_left, placed_run, serving
 from test_secure import SECURE, deployment, session_of
 
 
+@pytest.mark.processes
 def test_only_the_operators_certificate_may_ask_an_agent_to_start_anything(tmp_path: Path) -> None:
     endpoint = f"tls/127.0.0.1:{free_port()}"
     root = deployment(tmp_path, endpoint)

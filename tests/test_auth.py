@@ -54,6 +54,8 @@ def realtime_run(tmp_path: Path, forger: bool) -> tuple[dict, int]:
     return result, 0 if attack is None else int(attack.communicate(timeout=30)[0])
 
 
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_a_forger_answering_every_state_at_1_khz_is_counted_and_never_applied(tmp_path: Path) -> None:
     clean, _ = realtime_run(tmp_path / "clean", forger=False)
     attacked, sent = realtime_run(tmp_path / "attacked", forger=True)

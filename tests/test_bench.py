@@ -20,6 +20,7 @@ def bench(*args: str) -> dict:
     return json.loads(run.stdout)
 
 
+@pytest.mark.processes
 def test_core_times_both_sides_against_the_bare_library_calls_of_a_tick() -> None:
     core = bench("--part", "core", "--seconds", "0.5")["core"]
     assert core["ticks"] == 500
@@ -29,6 +30,7 @@ def test_core_times_both_sides_against_the_bare_library_calls_of_a_tick() -> Non
     assert core["auth_us"]["tag_and_check"] > 0 and "period" in core["verdict"]
 
 
+@pytest.mark.realtime
 def test_loop_and_lockstep_run_over_zenoh_to_their_end_beside_their_baselines() -> None:
     results = bench("--part", "loop", "--part", "lockstep", "--seconds", "1")
     loop, lockstep = results["loop"], results["lockstep"]
@@ -48,6 +50,7 @@ def test_loop_and_lockstep_run_over_zenoh_to_their_end_beside_their_baselines() 
     (["--seconds", "0"], "at `$.duration`"),
     (["--set", "control.wc=nan"], "at `$.control.wc`"),
 ])
+@pytest.mark.processes
 def test_bad_input_is_one_line_and_exit_2(args: list[str], says: str) -> None:
     run = subprocess.run([*CTM, *args], capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and says in run.stderr and "Traceback" not in run.stderr, run.stderr

@@ -100,6 +100,7 @@ def test_builtin_campaigns_load_and_the_disturbance_sweep_has_40_runs_or_more() 
     assert len(sweep.runs) >= 40 and {r.scenario.robot for r in sweep.runs} == {"two-link"}
 
 
+@pytest.mark.processes
 def test_interrupted_campaign_resumes_skipping_complete_runs_and_records_failures(tmp_path: Path) -> None:
     # Runs of 2 s (~0.4 s each in process), and a poll that only looks at the files' ends: between
     # the 2nd and the 6th there is time to interrupt even when both cores are busy.
@@ -138,6 +139,7 @@ def test_interrupted_campaign_resumes_skipping_complete_runs_and_records_failure
     assert "6 reused" in third.stderr and "2 failed" in third.stderr  # failed runs are retried, complete ones not
 
 
+@pytest.mark.processes
 def test_campaign_runs_over_zenoh_by_default(tmp_path: Path) -> None:
     spec = write(tmp_path, SMALL.replace("seeds = 2", "").replace("control.lpsi = [21600.0, 1e9]", ""))
     result = CliRunner().invoke(app, ["campaign", str(spec), "--out", str(tmp_path / "out")])

@@ -156,6 +156,7 @@ class Servos(Process):
             time.sleep(0.001)
 
 
+@pytest.mark.processes
 def test_the_drive_resets_the_fault_enables_quick_stops_re_arms_and_names_a_silent_node() -> None:
     """Against the emulator process, without Zenoh: the drive's calls as the runtime makes them."""
     with Servos([*RATE]) as servos:
@@ -195,6 +196,7 @@ def test_the_drive_resets_the_fault_enables_quick_stops_re_arms_and_names_a_sile
             assert f"node {node}: {change}" in said, said
 
 
+@pytest.mark.processes
 def test_a_node_that_does_not_answer_is_named() -> None:
     with Servos([*RATE]) as servos:
         drive = Cia402Drive(load_scenario("paper-2link", [*servos.sets, *options(node_ids="[1, 7]")]))
@@ -215,6 +217,8 @@ def measured_velocities(mcap: Path) -> dict[int, list[float]]:
         return {state["seq"]: state["dq"] for state in states}
 
 
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: Path) -> None:
     sets = [*RATE, "duration=3", *PATIENT_WATCHDOG]
     with Servos(sets) as servos:
@@ -237,6 +241,8 @@ def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: 
     assert np.median(np.abs(dq - moving)) < 0.05  # the servos measure velocity
 
 
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_a_hung_controller_makes_the_drive_quick_stop_and_the_servos_hold(tmp_path: Path) -> None:
     sets = [*RATE, "duration=4", "clock.mode=realtime", "plant.drive=cia402", *PATIENT_WATCHDOG]
     with Servos(sets) as servos:

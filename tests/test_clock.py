@@ -46,6 +46,7 @@ def test_wait_until_never_returns_early_and_reports_how_late_the_caller_was() ->
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="no SCHED_FIFO here")
+@pytest.mark.processes
 def test_realtime_priority_holds_inside_the_block_and_is_inherited_by_what_it_starts() -> None:
     seen = {}
     with realtime_priority(20) as refused:

@@ -132,6 +132,8 @@ def local_four(tmp_path_factory) -> tuple[Path, Path]:
     return spec, tmp / "out"
 
 
+@pytest.mark.cluster
+@pytest.mark.processes
 def test_a_campaign_on_a_scheduler_and_two_workers_gives_the_local_results(tmp_path: Path, local_four) -> None:
     spec, local = local_four
     out = tmp_path / "out"
@@ -151,6 +153,8 @@ def test_a_campaign_on_a_scheduler_and_two_workers_gives_the_local_results(tmp_p
     assert values(read_csv(out / "results.csv"), out) == [{**r, "status": "reused"} for r in values(rows, out)]
 
 
+@pytest.mark.cluster
+@pytest.mark.processes
 def test_a_killed_worker_has_its_run_moved_to_another_and_none_is_lost_or_doubled(tmp_path: Path) -> None:
     spec = write(tmp_path, FOUR.replace("duration = 2.0", "duration = 1.0"), "four.toml")
     out = tmp_path / "out"
@@ -188,8 +192,10 @@ def children(pid: int) -> list[psutil.Process]:
 
 @pytest.mark.parametrize("preload, shown", [
     ("import ctm\nctm.__version__ = '0.0.0+other'\n", "ctm 0.0.0+other"),
-    ("import ctm.common.messages\ncommon.messages.SCHEMA_HASH = '000000000000'\n", "schema 000000000000"),
+    ("import ctm.common.messages\nctm.common.messages.SCHEMA_HASH = '000000000000'\n", "schema 000000000000"),
 ])
+@pytest.mark.cluster
+@pytest.mark.processes
 def test_workers_of_another_version_are_refused_naming_both(tmp_path: Path, preload: str, shown: str) -> None:
     other = write(tmp_path, preload, "other_version.py")  # what that worker's ctm reports
     spec = write(tmp_path, FOUR, "four.toml")
@@ -211,6 +217,8 @@ def test_workers_of_another_version_are_refused_naming_both(tmp_path: Path, prel
 
 @pytest.mark.parametrize("argv", [["campaign", "SPEC", "--scheduler", "ADDRESS"],
                                   ["reproduce", "paper", "--out", "OUT"]])
+@pytest.mark.cluster
+@pytest.mark.processes
 def test_an_unreachable_scheduler_is_one_line_naming_it(tmp_path: Path, argv: list[str]) -> None:
     address = f"tcp://127.0.0.1:{free_port()}"  # nobody listens there
     spec = write(tmp_path, FOUR, "four.toml")
@@ -224,6 +232,8 @@ def test_an_unreachable_scheduler_is_one_line_naming_it(tmp_path: Path, argv: li
     assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
 
 
+@pytest.mark.cluster
+@pytest.mark.processes
 def test_a_scheduler_without_workers_for_zenoh_runs_is_refused(tmp_path: Path) -> None:
     proc, spec = scheduler(tmp_path), write(tmp_path, FOUR, "four.toml")
     try:
@@ -261,6 +271,8 @@ def star(workers: int) -> Iterator[tuple[Host, list[tuple[Host, str]]]]:
 
 
 @needs_root
+@pytest.mark.cluster
+@pytest.mark.processes
 def test_a_campaign_over_two_worker_hosts_brings_every_mcap_back(tmp_path: Path) -> None:
     """Scheduler and client on one host, a worker on each of two others, linked only to the first;
     the workers cannot see `--out`, so each MCAP comes back through Dask."""

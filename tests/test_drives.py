@@ -44,6 +44,8 @@ def first_python_block(page: Path) -> str:
     return re.search(r"```python\n(.*?)```", page.read_text(), re.S).group(1)
 
 
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_the_docs_example_drive_runs_a_realtime_run_as_written(tmp_path: Path) -> None:
     """docs/drives.md's first code block, copied into a module outside the project, drives a 3 s
     realtime paper-2link; `ctm evaluate` reads its log and says why there is no velocity error."""
@@ -78,6 +80,7 @@ def test_a_recorder_finishes_a_run_without_truth_once_its_announced_channels_are
     writer.close()
 
 
+@pytest.mark.processes
 def test_ctm_drives_lists_the_simulators_and_the_cia402_drive() -> None:
     out = ctm("drives", "--json")
     assert out.returncode == 0, out.stderr
@@ -95,6 +98,7 @@ def test_ctm_drives_lists_the_simulators_and_the_cia402_drive() -> None:
     ("toy_drives:Nowhere", "cannot load drive 'toy_drives:Nowhere'"),
     ("no_such_module:Drive", "cannot load drive 'no_such_module:Drive'"),
 ])
+@pytest.mark.processes
 def test_a_drive_that_cannot_be_used_is_one_line_before_anything_starts(drive: str, message: str,
                                                                           tmp_path: Path) -> None:
     out = ctm("run", "paper-2link", "--mode", "realtime", "--drive", drive, "--out", str(tmp_path))
@@ -116,6 +120,7 @@ def test_what_a_drive_cannot_do_is_refused_naming_the_drive_and_the_method(tmp_p
     assert drive_class("toy_drives:StillArm").owns_clock is False
 
 
+@pytest.mark.processes
 def test_a_plant_whose_drive_has_other_joints_refuses_before_tick_0(tmp_path: Path) -> None:
     write_key(tmp_path / "run.key")
     out = ctm("serve", "plant", "paper-2link", "--run", "three", "--set", "clock.mode=realtime",
@@ -124,6 +129,7 @@ def test_a_plant_whose_drive_has_other_joints_refuses_before_tick_0(tmp_path: Pa
     assert "drive toy_drives:ThreeJoints has 3 joints and 3 torque limits; the scenario's robot two-link has 2" in out.stderr
 
 
+@pytest.mark.realtime
 def test_a_drive_that_raises_aborts_the_run_naming_the_drive_and_the_method(tmp_path: Path) -> None:
     out = ctm("run", "paper-2link", "--mode", "realtime", "--set", "duration=2", "--drive", "toy_drives:Faulty",
               "--out", str(tmp_path))
@@ -136,6 +142,8 @@ def test_a_drive_that_raises_aborts_the_run_naming_the_drive_and_the_method(tmp_
     assert aborted[0]["seq"] == 199 and log.trace.ticks <= 200  # the 200th write is tick 199's
 
 
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_a_drive_that_owns_the_clock_sets_the_pace(tmp_path: Path) -> None:
     out = ctm("run", "paper-2link", "--mode", "realtime", "--set", "duration=1", "--drive", "toy_drives:Clocked",
               "--out", str(tmp_path), "--json")

@@ -34,6 +34,7 @@ def json_lines(text: str) -> list[dict]:
     return [json.loads(line) for line in text.splitlines() if line.startswith("{")]
 
 
+@pytest.mark.processes
 def test_evaluate_gives_exactly_what_a_distributed_run_printed(tmp_path: Path) -> None:
     ran = cli("run", "paper-2link", "--json", "--method", "PM", "--out", str(tmp_path), *(f"--set={s}" for s in SHORT))
     assert ran.exit_code == 0, ran.output

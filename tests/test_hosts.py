@@ -26,8 +26,9 @@ from ctm.runtime.log import read_log
 from test_services import write_key_file
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
-pytestmark = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
-                                reason="network namespaces need root and iproute2")
+pytestmark = [pytest.mark.root, pytest.mark.processes,
+              pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
+                                 reason="network namespaces need root and iproute2")]
 
 
 @dataclass(frozen=True)
@@ -101,6 +102,7 @@ def spread_run(tmp_path: Path, scenario, run: str, link_rate: str | None = None)
     return codes, mcap, plant_err
 
 
+@pytest.mark.processes
 def test_a_lockstep_run_across_two_hosts_equals_the_inprocess_run(tmp_path: Path) -> None:
     scenario = load_scenario("paper-panda6", ["duration=0.5"])
     codes, mcap, err = spread_run(tmp_path, scenario, "two-hosts")
@@ -111,6 +113,7 @@ def test_a_lockstep_run_across_two_hosts_equals_the_inprocess_run(tmp_path: Path
     np.testing.assert_allclose(log.trace.dq_hat, reference.dq_hat, rtol=0, atol=1e-9)
 
 
+@pytest.mark.realtime
 def test_a_throttled_link_costs_deadlines_in_realtime_but_never_the_plants_clock(tmp_path: Path) -> None:
     """3 Mbit/s each way is about what a 1 kHz loop through a router needs (State, Truth, Torque
     and Telemetry cross the link, some twice): the queue delays every Torque past its deadline.

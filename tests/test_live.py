@@ -1,5 +1,6 @@
 """The live view: a Foxglove client connected to `ctm run --live` sees the log's channels and data."""
 
+import pytest
 import json
 import threading
 import time
@@ -26,6 +27,7 @@ def connect_when_up(uri: str, timeout: float = 30.0):
             time.sleep(0.05)
 
 
+@pytest.mark.processes
 def test_a_foxglove_client_receives_the_runs_states_and_arm_live(tmp_path: Path) -> None:
     port = free_port()
     scenario = load_scenario("paper-2link", ["duration=4"])

@@ -173,6 +173,7 @@ def test_a_damaged_summary_is_one_line_and_every_chunk_is_still_read(log: Path, 
     assert damaged.complete and ticks(bad) == set(range(TICKS))
 
 
+@pytest.mark.processes
 def test_the_cli_prints_one_line_per_problem_exits_2_and_evaluates_what_it_read(log: Path, tmp_path: Path) -> None:
     crc, _ = crc_flipped(log, tmp_path / "crc.mcap", 2)
     messages = rewritten(log, tmp_path / "messages.mcap", {("/truth", 10): b"[]"})

@@ -48,6 +48,7 @@ def ctm(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     ("gateway.watchdog_misses=0", "Expected `int` >= 1 - at `$.gateway.watchdog_misses`"),
     ("mismatch.viscous=[0.1, 0.2, 0.3]", "mismatch.viscous: expected 1 or 2 values"),
 ])
+@pytest.mark.processes
 def test_every_bad_input_is_one_line_and_exit_2_before_any_service_starts(override: str, named: str,
                                                                          tmp_path: Path) -> None:
     out = ctm("run", "paper-2link", "--set", override, "--out", str(tmp_path / "runs"))
@@ -65,6 +66,7 @@ def test_an_unwritable_out_is_refused_before_any_service_starts(tmp_path: Path) 
 
 
 @pytest.mark.parametrize("args", [["--wc", "-1"], ["--wo", "0"], ["--lpsi", "nan"], ["--rate", "inf"]])
+@pytest.mark.processes
 def test_gains_refuses_non_positive_bandwidths_as_invalid_input(args: list[str]) -> None:
     out = ctm("gains", *args)
     assert out.returncode == 2 and "invalid input" in out.stderr and "UNSTABLE" not in out.stdout
@@ -129,6 +131,7 @@ def test_outcomes_follow_the_closing_event_the_watchdog_and_the_thresholds() -> 
     assert "truncated after 7 ticks" in verdict(scenario, [], 7, 0.0, False).reason
 
 
+@pytest.mark.processes
 def test_a_router_killed_mid_run_is_called_the_link_in_the_log_and_the_services_messages(tmp_path: Path) -> None:
     """Through a router, all three services lose their links at once: they say it is the link, and
     the recorder's log says so too; `ctm evaluate` calls the run aborted, with that reason."""

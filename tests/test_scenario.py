@@ -73,6 +73,7 @@ def test_cli_refuses_unstable_gains_unless_told_to_run_them():
     assert CliRunner().invoke(app, [*args, "--allow-unstable"]).exit_code in (0, 3)
 
 
+@pytest.mark.processes
 def test_cli_reports_a_bad_scenario_in_one_line_without_a_traceback(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[control]\nmethod = "PM"\nwc = "x"\n')

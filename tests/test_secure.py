@@ -130,6 +130,8 @@ def secured_run(tmp_path: Path):
             router.wait(timeout=10)
 
 
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_only_the_holders_of_the_right_certificates_can_connect_drive_listen_or_rearm(secured_run) -> None:
     root, services, mcap, scenario = secured_run
     # The operator's answer must come while the run lasts (not within 2 s, once, with both cores

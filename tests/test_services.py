@@ -54,6 +54,7 @@ def assert_reproduces_inproc(result: RunResult, scenario) -> None:
     assert msgspec.structs.replace(result, mcap=None, rss_mb={}) == evaluate(reference)
 
 
+@pytest.mark.processes
 def test_two_lockstep_runs_at_once_each_reproduce_the_inprocess_run(tmp_path: Path) -> None:
     """paper-2link and paper-panda6 side by side on one machine: each log holds one message of
     each kind per tick and the in-process run's numbers, so nothing crossed from one run to the other."""
@@ -65,6 +66,7 @@ def test_two_lockstep_runs_at_once_each_reproduce_the_inprocess_run(tmp_path: Pa
         assert_reproduces_inproc(result, scenario)
 
 
+@pytest.mark.realtime
 def test_realtime_run_reports_round_trips_and_misses(tmp_path: Path) -> None:
     out = subprocess.run([sys.executable, "-m", "ctm.cli", "run", "paper-panda6", "--mode", "realtime",
                           "--set", "duration=0.5", "--out", str(tmp_path), "--json"],
@@ -87,6 +89,7 @@ def test_realtime_run_reports_round_trips_and_misses(tmp_path: Path) -> None:
     assert no_round_trip <= missed <= no_round_trip + lost
 
 
+@pytest.mark.processes
 def test_malformed_messages_are_counted_and_reported_not_fatal(tmp_path: Path) -> None:
     scenario = load_scenario("paper-2link", ["duration=3"])
     endpoint, run, key_file = f"tcp/127.0.0.1:{free_port()}", f"malformed-{time.time_ns()}", write_key_file(tmp_path)
@@ -123,6 +126,7 @@ def write_key_file(folder: Path) -> Path:
     return folder / "run.key"
 
 
+@pytest.mark.processes
 def test_service_without_peers_exits_with_a_clear_message(tmp_path: Path) -> None:
     started = time.monotonic()
     out = subprocess.run([sys.executable, "-m", "ctm.cli", "serve", "controller", "paper-2link", "--run", "lonely",
@@ -158,6 +162,7 @@ def test_a_bad_scenario_is_refused_before_any_service_starts(tmp_path: Path) -> 
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.processes
 def test_a_failing_service_stops_the_run_and_is_quoted(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # Skip the launcher's own check, so that the controller process meets the bad gains itself.
     monkeypatch.setattr("ctm.apps.launch.validate", lambda scenario: None)
@@ -200,6 +205,7 @@ def assert_all_end_cleanly(services: Services) -> None:
 LONG = ("duration=60",)  # a lockstep run that lasts until the test has done its harm
 
 
+@pytest.mark.processes
 def test_recorder_finalises_its_log_on_sigterm(tmp_path: Path) -> None:
     scenario = load_scenario("paper-2link", LONG)
     with started_run(tmp_path, "cut-short", scenario, 300) as (services, mcap):
@@ -214,6 +220,7 @@ def test_recorder_finalises_its_log_on_sigterm(tmp_path: Path) -> None:
     assert np.array_equal(log.trace.seq, np.arange(log.trace.ticks))
 
 
+@pytest.mark.processes
 def test_a_killed_recorder_leaves_a_log_readable_up_to_its_last_flush(tmp_path: Path) -> None:
     scenario = load_scenario("paper-2link", LONG)
     with started_run(tmp_path, "no-scribe", scenario, 1500) as (services, mcap):
@@ -227,6 +234,7 @@ def test_a_killed_recorder_leaves_a_log_readable_up_to_its_last_flush(tmp_path: 
     assert np.array_equal(log.trace.seq, np.arange(log.trace.ticks))
 
 
+@pytest.mark.processes
 def test_a_killed_controller_aborts_the_run_and_the_log_keeps_every_tick_until_then(tmp_path: Path) -> None:
     scenario = load_scenario("paper-2link", LONG)
     with started_run(tmp_path, "no-brain", scenario, 300) as (services, mcap):
@@ -254,6 +262,7 @@ def test_a_killed_controller_aborts_the_run_and_the_log_keeps_every_tick_until_t
     assert all(result["gateway"][key] == value for key, value in aborted["counts"].items())
 
 
+@pytest.mark.processes
 def test_services_run_as_clients_of_a_router_with_the_deploy_configs(tmp_path: Path) -> None:
     """The across-machines layout, on loopback: deploy/router.py and three clients."""
     deploy = Path(__file__).resolve().parent.parent / "deploy"
@@ -276,6 +285,8 @@ def test_services_run_as_clients_of_a_router_with_the_deploy_configs(tmp_path: P
     assert read_log(mcap).counts == {**{kind: 500 for kind in TICK_KINDS}, "event": 2}
 
 
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_a_hung_controller_trips_the_watchdog_into_the_safe_state_in_realtime(tmp_path: Path) -> None:
     """SIGSTOP the controller for 0.5 s of a realtime run: the watchdog (here 200 misses or 0.2 s,
     so that a busy machine's ordinary streaks cannot trip it) puts the gateway in the safe state,
@@ -303,6 +314,7 @@ def test_a_hung_controller_trips_the_watchdog_into_the_safe_state_in_realtime(tm
     assert not np.allclose(trace.tau_applied[after], trace.tau[after])
 
 
+@pytest.mark.processes
 def test_ctm_arm_asks_until_the_plant_is_known_to_its_new_session() -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with zenoh.open(zenoh_config(listen=[endpoint], env={})) as plant_side:
@@ -318,6 +330,8 @@ def test_ctm_arm_asks_until_the_plant_is_known_to_its_new_session() -> None:
     assert arm.returncode == 0 and "late: re-armed" in out, err
 
 
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state_and_the_controller_resumes_bumpless(
         tmp_path: Path) -> None:
     # 20 s outlast two `ctm arm` calls (~3.5 s each with both cores hogged, ~2 s idle: 8 s was too
@@ -382,6 +396,8 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state_and_the_controlle
 
 
 @pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"), reason="needs root and setpriv")
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_a_service_refused_a_realtime_priority_says_so_and_carries_on(tmp_path: Path) -> None:
     """Without CAP_SYS_NICE (dropped from the bounding set) SCHED_FIFO is refused: a notice, then
     the service's ordinary work (here: waiting for a plant that never comes)."""

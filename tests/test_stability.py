@@ -1,5 +1,6 @@
 """Gain checks: the paper's continuous conditions and the sampled loop, through `ctm gains` too."""
 
+import pytest
 import json
 import subprocess
 import sys
@@ -72,6 +73,7 @@ def test_every_method_is_checked():
         assert check(method, make_estimate(method, g, 1e-3), g, 1e-3, 1).stable, method
 
 
+@pytest.mark.processes
 def test_the_console_script_exit_code():
     # The real entry point, as a user types it.
     done = subprocess.run([sys.executable, "-m", "ctm.cli", "gains", "--wc", "500", "--delay", "1"],

@@ -79,6 +79,7 @@ def untyped(schema: dict, where: str = "$") -> list[str]:
     return found
 
 
+@pytest.mark.processes
 def test_the_log_has_ctms_topics_and_the_viewers(channels: list[dict]) -> None:
     assert {c["topic"] for c in channels} == OWN_TOPICS | set(VIEW_TOPICS)
     assert all(c["messageEncoding"] == "json" and c["schemaEncoding"] == "jsonschema" for c in channels)
@@ -96,6 +97,8 @@ def test_no_ctm_schema_has_a_union_or_an_untyped_property(channels: list[dict]) 
         "$.dq: anyOf", "$.dq: no type"]
 
 
+@pytest.mark.processes
+@pytest.mark.viewer
 def test_the_viewers_parser_accepts_every_topic_of_a_real_log(channels: list[dict], cache: Path) -> None:
     require_node()
     verdicts = parse_channels(studio_parser(cache), channels)
@@ -122,6 +125,8 @@ def test_the_viewers_parser_refuses_what_the_viewer_would_drop(cache: Path) -> N
     assert not verdicts["no properties"]["ok"]  # Object.entries(undefined) throws
 
 
+@pytest.mark.processes
+@pytest.mark.viewer
 def test_the_foxglove_schemas_are_the_viewers_own(cache: Path) -> None:
     require_node()
     assert foxglove_schemas(cache, sorted(FOXGLOVE_SCHEMAS)) == FOXGLOVE_SCHEMAS
@@ -135,6 +140,7 @@ def test_every_view_message_is_valid_for_its_schema(messages: dict) -> None:
             validator.validate(message)
 
 
+@pytest.mark.processes
 def test_truth_log_times_are_tick_0s_time_plus_k_periods(messages: dict) -> None:
     (start,) = [event for _, event in messages["/event"] if event["kind"] == "start"]
     period_ns = 1e9 / 1000.0
@@ -151,6 +157,7 @@ def test_truth_log_times_are_tick_0s_time_plus_k_periods(messages: dict) -> None
     assert len(ticks) == 2000 and all(len(times) == 1 for times in ticks.values())
 
 
+@pytest.mark.processes
 def test_the_frames_are_the_arms_forward_kinematics(messages: dict) -> None:
     robot = load_robot("two-link")
     truth = {log_time: m["q"] for log_time, m in messages["/truth"]}
@@ -178,6 +185,7 @@ def assert_frames_compose(robot: Robot, pose: str, frames: list[dict], q: np.nda
     assert np.allclose(placement.homogeneous, data.oMi[robot.model.njoints - 1].homogeneous, atol=1e-12)
 
 
+@pytest.mark.processes
 def test_events_are_log_lines_leveled_by_kind(messages: dict) -> None:
     lines = [m for _, m in messages["/log"]]
     assert [(m["name"], m["level"], m["message"].split(" ")[0]) for m in lines] == [
@@ -203,6 +211,7 @@ def referenced_topics(layout: dict) -> tuple[set[str], set[str]]:
     return read, inputs | outputs
 
 
+@pytest.mark.processes
 def test_ctm_layout_names_the_logs_topics(run: Path, channels: list[dict], tmp_path: Path) -> None:
     out = tmp_path / "ctm.json"
     subprocess.run([sys.executable, "-c", "from ctm.cli import app; app()", "layout", "--out", str(out)], check=True)

@@ -31,6 +31,7 @@ def test_core_times_both_sides_against_the_bare_library_calls_of_a_tick() -> Non
 
 
 @pytest.mark.realtime
+@pytest.mark.processes
 def test_loop_and_lockstep_run_over_zenoh_to_their_end_beside_their_baselines() -> None:
     results = bench("--part", "loop", "--part", "lockstep", "--seconds", "1")
     loop, lockstep = results["loop"], results["lockstep"]

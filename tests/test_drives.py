@@ -106,6 +106,7 @@ def test_a_drive_that_cannot_be_used_is_one_line_before_anything_starts(drive: s
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.processes
 def test_what_a_drive_cannot_do_is_refused_naming_the_drive_and_the_method(tmp_path: Path) -> None:
     cv = ctm("run", "paper-2link", "--mode", "realtime", "--method", "CV", "--drive", "toy_drives:StillArm")
     assert cv.returncode == 2 and "method CV needs measured velocities and drive toy_drives:StillArm" in cv.stderr
@@ -130,6 +131,7 @@ def test_a_plant_whose_drive_has_other_joints_refuses_before_tick_0(tmp_path: Pa
 
 
 @pytest.mark.realtime
+@pytest.mark.processes
 def test_a_drive_that_raises_aborts_the_run_naming_the_drive_and_the_method(tmp_path: Path) -> None:
     out = ctm("run", "paper-2link", "--mode", "realtime", "--set", "duration=2", "--drive", "toy_drives:Faulty",
               "--out", str(tmp_path))

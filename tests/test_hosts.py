@@ -114,6 +114,7 @@ def test_a_lockstep_run_across_two_hosts_equals_the_inprocess_run(tmp_path: Path
 
 
 @pytest.mark.realtime
+@pytest.mark.processes
 def test_a_throttled_link_costs_deadlines_in_realtime_but_never_the_plants_clock(tmp_path: Path) -> None:
     """3 Mbit/s each way is about what a 1 kHz loop through a router needs (State, Truth, Torque
     and Telemetry cross the link, some twice): the queue delays every Torque past its deadline.

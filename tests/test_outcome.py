@@ -57,6 +57,7 @@ def test_every_bad_input_is_one_line_and_exit_2_before_any_service_starts(overri
     assert not (tmp_path / "runs").exists()  # nothing ran, nothing was written
 
 
+@pytest.mark.processes
 def test_an_unwritable_out_is_refused_before_any_service_starts(tmp_path: Path) -> None:
     blocker = tmp_path / "a-file"
     blocker.write_text("not a directory")

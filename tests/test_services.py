@@ -67,6 +67,7 @@ def test_two_lockstep_runs_at_once_each_reproduce_the_inprocess_run(tmp_path: Pa
 
 
 @pytest.mark.realtime
+@pytest.mark.processes
 def test_realtime_run_reports_round_trips_and_misses(tmp_path: Path) -> None:
     out = subprocess.run([sys.executable, "-m", "ctm.cli", "run", "paper-panda6", "--mode", "realtime",
                           "--set", "duration=0.5", "--out", str(tmp_path), "--json"],
@@ -138,6 +139,7 @@ def test_service_without_peers_exits_with_a_clear_message(tmp_path: Path) -> Non
     assert time.monotonic() - started < 20  # imports, then the one second
 
 
+@pytest.mark.processes
 def test_a_controller_given_another_scenario_is_refused_before_tick_0_naming_the_field(tmp_path: Path) -> None:
     """Services started by hand, the controller with another method: all three refuse to start the
     run, each naming the field and both values; nothing was run."""

@@ -88,6 +88,7 @@ def test_the_log_has_ctms_topics_and_the_viewers(channels: list[dict]) -> None:
     assert {c["topic"]: (c["schemaName"], c["schema"].encode()) for c in channels} == channel_schemas()
 
 
+@pytest.mark.processes
 def test_no_ctm_schema_has_a_union_or_an_untyped_property(channels: list[dict]) -> None:
     own = [c for c in channels if c["topic"] in OWN_TOPICS]
     assert len(own) == 5
@@ -107,6 +108,8 @@ def test_the_viewers_parser_accepts_every_topic_of_a_real_log(channels: list[dic
     assert "transforms" in verdicts["/tf/actual"]["fields"] and "entities" in verdicts["/arm/desired"]["fields"]
 
 
+@pytest.mark.processes
+@pytest.mark.viewer
 def test_the_viewers_parser_refuses_what_the_viewer_would_drop(cache: Path) -> None:
     require_node()
     state = {"type": "object", "properties": {"seq": {"type": "integer"}}}
@@ -132,6 +135,7 @@ def test_the_foxglove_schemas_are_the_viewers_own(cache: Path) -> None:
     assert foxglove_schemas(cache, sorted(FOXGLOVE_SCHEMAS)) == FOXGLOVE_SCHEMAS
 
 
+@pytest.mark.processes
 def test_every_view_message_is_valid_for_its_schema(messages: dict) -> None:
     for topic, name in VIEW_TOPICS.items():
         assert messages[topic], topic

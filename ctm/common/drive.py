@@ -6,7 +6,8 @@ state machine with its limits, watchdog and re-arm, events, liveliness, progress
 scheduling, lockstep for drives that can step, and the end of the run. It calls a drive's methods
 from one thread, its tick loop, in this order: `enable()` once before tick 0; then every tick
 `read()`, and either `write(tau)` or, while the gateway holds the drive in its safe state,
-`hold()`; `enable()` again on a re-arm; `close()` once at the end, whatever happened.
+`hold()`; `enable()` again on a re-arm; `stop()` once after the last tick or whatever ended the run, before
+the closing Event; `close()` once at the end, whatever happened.
 
 A drive is a class constructed with the run's Scenario; its own settings come from the
 scenario's `[plant.options]` table. Its capabilities are class attributes, so that `ctm drives`
@@ -26,10 +27,15 @@ if TYPE_CHECKING:
 
 
 class Reading(NamedTuple):
-    """The joint positions at the current tick [rad], and velocities [rad/s] where measured."""
+    """The joint positions at the current tick [rad], and velocities [rad/s] where measured.
+
+    `applied`: where the drive measured that the torque over the last tick was not what it was
+    given (a servo's own torque limit), the torque that did apply [N·m]; the State reports it,
+    `clamped`, instead of the gateway's. None: what it was given applied."""
 
     q: np.ndarray
     dq: np.ndarray | None = None
+    applied: np.ndarray | None = None
 
 
 class GroundTruth(NamedTuple):
@@ -82,6 +88,16 @@ class Drive(ABC):
     def ground_truth(self) -> GroundTruth:
         """Simulators only (`has_truth`): the true state of the current tick."""
         raise NotImplementedError(f"{type(self).__name__} has no ground truth (has_truth is False)")
+
+    def stop(self) -> None:
+        """The controlled stop at every end of the run, normal or not: bring the arm to rest in the
+        drive's stop state, before the closing Event. What goes wrong there (a fault) raises, and
+        the closing Event says so (the run is `aborted`)."""
+
+    def notes(self) -> list[str]:
+        """What the drive did that the run's log should say, once each (a limit capped, a fault
+        reset); the runtime publishes them as `drive` Events after enable() and stop()."""
+        return []
 
     def close(self) -> None:
         """Release the hardware; called once at the end of the run, after an error too."""

@@ -59,9 +59,12 @@ class PlantSide:
     def state(self, rtt_us: float | None = None) -> State:
         """State k: the reading of `sample`, and what the drive applied over the last tick."""
         applied, reading = self.effect[0], self.reading
+        tau, how = applied.tau, applied.applied_as
+        if reading.applied is not None and tau is not None:  # the drive measured another torque: that one applied
+            tau, how = reading.applied, "clamped"
         return State(seq=self.k, t=self.t, q=reading.q.tolist(), safe=self.gateway.safe,
-                     applied=[] if applied.tau is None else applied.tau.tolist(), applied_seq=applied.seq,
-                     applied_as=applied.applied_as, misses=self.gateway.counts["missed"],
+                     applied=[] if tau is None else tau.tolist(), applied_seq=applied.seq,
+                     applied_as=how, misses=self.gateway.counts["missed"],
                      dq=None if reading.dq is None else reading.dq.tolist(), rtt_us=rtt_us)
 
     def observe(self) -> State:

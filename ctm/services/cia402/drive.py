@@ -1,20 +1,30 @@
 """The CiA 402 drive: CANopen servos in cyclic synchronous torque (mode 10), over python-can.
 
 Every tick, read() sends one SYNC and waits for every node's TPDOs of that cycle (statusword,
-position, mode display; velocity); write() sends each node's RPDO (controlword, target torque,
-mode), which the servo takes in at the next SYNC: latency 1, as on real servos. hold() sends the
-quick stop command instead, and the servo holds by itself.
+position, mode display; velocity, torque actual); write() sends each node's RPDO (controlword,
+target torque, mode), which the servo takes in at the next SYNC: latency 1, as on real servos.
+hold() sends the quick stop command instead, and the servo holds by itself. Units are the
+servo's (settings.py converts them through the gear, polarity and offset).
 
-enable() configures the nodes by SDO the first time (NMT, PDO mapping, cycle period, rated
-torque), then, with SYNC and RPDOs on periodic tasks as canopen's BaseNode402 expects, sets mode
-10 and steps each node's power state machine to SWITCHED ON, resetting a fault on the way. The
-last step, enable operation, rides on the first write(), so that a servo's brake is released at
-the SYNC where the first torque takes effect, not while it would hold zero torque (on a re-arm,
-a servo in QUICK STOP ACTIVE resumes the same way). close() switches every servo off and the
-nodes to NMT pre-operational, and releases the bus.
+enable() the first time configures the nodes by SDO (NMT, PDO mapping, cycle period, heartbeat
+consumer, abort connection option; rated and max torque, stop option codes read), each access
+named when it fails; then, with SYNC and RPDOs on periodic tasks as canopen's BaseNode402
+expects, checks what it measures before anything is enabled (the start pose, the joint limits,
+the velocity against the change of position, the servo's torque limit) and refuses the run
+naming the joint, object and figures; shows a fault found at power-on and resets it only where
+plant.options.fault_reset says so; sets mode 10 and steps each node to OPERATION ENABLED, with
+the gravity torque of the measured pose as its target, and returns once every brake is open:
+tick 0 starts with the arm held by its motors, as the gateway's first torque says. On a re-arm,
+a servo in QUICK STOP ACTIVE resumes with the next torque (transition 16), others step again.
 
-Threads: canopen's notifier thread receives (TPDOs, SDO responses) and hands each cycle's TPDOs
-over to the tick loop through `Cycle`; everything else runs in the runtime's thread.
+stop() is the controlled stop at every end of a run, normal or not, under SYNC until it is done:
+disable operation (where 0x605C = 1: the servo stops, closes its brake, then shows SWITCHED ON)
+or quick stop, a wait for each servo's end state or standstill, and only then the torque off;
+a fault is never reset there, and every fault found raises, for the closing Event. close() looks
+at the statuswords afresh, stops what stop() did not, stops the heartbeat and releases the bus.
+
+Threads: canopen's notifier thread receives (TPDOs, SDO responses, heartbeats) and hands each
+cycle's TPDOs over to the tick loop through `Cycle`; everything else runs in the runtime's thread.
 """
 
 from __future__ import annotations
@@ -30,21 +40,27 @@ import canopen
 import numpy as np
 from canopen.pdo import PdoMap
 from canopen.profiles.p402 import BaseNode402, State402
-from canopen.sdo import SdoCommunicationError
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from ctm.common.drive import Drive, Reading
 from ctm.common.scenario import Scenario, ScenarioError, per_joint
 from ctm.common.setup import robot_of
-from ctm.services.cia402.dictionary import (CIA402, CONTROLWORD, CST_NAME, CYCLE_PERIOD, DEVICE_TYPE, ERROR_CODE,
-                                        POSITION_ACTUAL, RATED_TORQUE, RPDOS, TARGET_TORQUE, TPDOS, VELOCITY_ACTUAL,
-                                        filters, map_pdos, master_hears, servo_dictionary)
+from ctm.services.cia402.dictionary import (ABORT_CONNECTION, CIA402, CONSUMER_HEARTBEAT, CONTROLWORD, CST, CST_NAME,
+                                            CYCLE_PERIOD, DEVICE_TYPE, DISABLE_OPERATION_OPTION, ERROR_CODE,
+                                            HEARTBEAT, INTERNAL_LIMIT, MASTER_ID, MAX_TORQUE, POSITION_ACTUAL,
+                                            QUICK_STOP_OPTION, RATED_TORQUE, RPDOS, STATUSWORD, SUPPORTED_MODES,
+                                            TARGET_TORQUE, TORQUE_ACTUAL, TPDOS, VELOCITY_ACTUAL, filters, map_pdos,
+                                            master_hears, servo_dictionary)
 from ctm.services.cia402.power import ENABLED, FAULT, FAULT_REACTION, QUICK_STOP, SWITCH_ON_DISABLED, SWITCHED_ON
-from ctm.services.cia402.settings import (PER_MILLE_MAX, bus_kwargs, from_increments, new_network, settings_of,
-                                      to_per_mille)
+from ctm.services.cia402.settings import PER_MILLE_MAX, bus_kwargs, new_network, settings_of
 
 ENABLE = State402.CW_OPERATION_ENABLED
 QUICK_STOP_COMMAND = State402.CW_QUICK_STOP
-STANDING = (SWITCHED_ON, QUICK_STOP, ENABLED)  # where the cyclic enable operation takes a servo on by itself
+DISABLE_OPERATION = State402.CW_SWITCH_ON  # transition 5, with the servo's 0x605C reaction
+DISABLE_VOLTAGE = State402.CW_DISABLE_VOLTAGE
+FAULTS = (FAULT, FAULT_REACTION)
+AT_REST_CYCLES = 3  # consecutive SYNCs below plant.options.standstill: a joint at rest
+OPERATIONAL = 0x05  # the NMT state the drive's heartbeat says
 # canopen's timeouts (SDO 0.3 s, a state change 0.4 s, a TPDO 0.2 s) suit an idle machine: on a
 # loaded one a virtual bus can answer later. A real servo answers in milliseconds either way, so
 # the longer ones only make a failure take longer to be reported.
@@ -53,9 +69,18 @@ NODE_TIMEOUTS_S = {"TIMEOUT_SWITCH_OP_MODE": 2.0, "TIMEOUT_SWITCH_STATE_FINAL": 
                    "TIMEOUT_SWITCH_STATE_SINGLE": 2.0, "TIMEOUT_CHECK_TPDO": 1.0}
 
 
+class SdoError(ConnectionError):
+    """An SDO access that failed, naming node, object, value and abort code (`answered`: the node
+    aborted it; else it did not answer)."""
+
+    def __init__(self, message: str, answered: bool) -> None:
+        super().__init__(message)
+        self.answered = answered
+
+
 def trouble(state: str, commanded: int | None, waited: int, patience: int) -> str | None:
     """Why a servo in `state` cannot go on, `waited` SYNCs after `commanded` was first sent (None: it can)."""
-    if state in (FAULT, FAULT_REACTION):
+    if state in FAULTS:
         return f"in {state}"
     if commanded == ENABLE and state != ENABLED and waited > patience:
         return f"in {state}, not {ENABLED}, {waited} cycles after enable operation"
@@ -63,8 +88,13 @@ def trouble(state: str, commanded: int | None, waited: int, patience: int) -> st
 
 
 def unfit_rated(rated: np.ndarray, limit: np.ndarray) -> list[int]:
-    """The joints whose limit exceeds what 0x6071 (INT16 ‰ of the rated torque) can express."""
+    """The joints whose limit exceeds what 0x6071 (INT16 ‰ of the joint's rated torque) can express."""
     return np.flatnonzero(limit > rated * PER_MILLE_MAX + 1e-9).tolist()
+
+
+def torque_cap(rated: np.ndarray, max_per_mille: np.ndarray, gear: np.ndarray) -> np.ndarray:
+    """The joint torque the servos deliver at most: 0x6072 × 0x6076 × gear [N·m]."""
+    return max_per_mille / 1000 * rated * gear
 
 
 class Cycle:
@@ -116,30 +146,59 @@ def cycling(network: canopen.Network, nodes: list[BaseNode402], period: float) -
 
 
 def patient(node: BaseNode402) -> BaseNode402:
-    """The node with canopen's timeouts stretched (SDO_TIMEOUT_S, NODE_TIMEOUTS_S)."""
+    """The node with canopen's timeouts stretched (SDO_TIMEOUT_S, NODE_TIMEOUTS_S), and every SDO
+    access of it named when it fails (`SdoError`)."""
     node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
     for name, seconds in NODE_TIMEOUTS_S.items():
         setattr(node, name, seconds)
+    client = node.sdo
+    upload, download = client.upload, client.download
+
+    def named(what: str, call, index: int, subindex: int, data: bytes | None = None):
+        try:
+            return call(index, subindex) if data is None else call(index, subindex, data)
+        except (SdoAbortedError, SdoCommunicationError) as err:  # a message naming neither node nor object
+            value = ""
+            if data is not None:
+                try:
+                    value = f" = {node.object_dictionary.get_variable(index, subindex).decode_raw(data)}"
+                except Exception:  # an object outside the dictionary: its bytes
+                    value = f" = 0x{bytes(data).hex()}"
+            raise SdoError(f"node {node.id}: SDO {what} of 0x{index:04X}:{subindex:02X}{value} failed: {err}",
+                           isinstance(err, SdoAbortedError)) from None
+
+    client.upload = lambda index, subindex: named("read", upload, index, subindex)
+    client.download = lambda index, subindex, data, force_segment=False: named(
+        "write", lambda i, s, d: download(i, s, d, force_segment), index, subindex, data)
     return node
 
 
-def configure(node: BaseNode402, period: float) -> float:
-    """NMT pre-operational, check it is a CiA 402 device, map its PDOs and set its cycle period by SDO;
-    returns its rated torque [N·m]."""
+def configure(node: BaseNode402, period: float, options) -> dict[str, int]:
+    """NMT pre-operational, check it is a CiA 402 device with mode 10, map its PDOs, set its cycle
+    period, heartbeat consumer and abort connection option by SDO; returns what it read of it."""
     node.nmt.state = "PRE-OPERATIONAL"
     try:
         device = node.sdo[DEVICE_TYPE].raw
-    except SdoCommunicationError:
+    except SdoError as err:
+        if err.answered:
+            raise
         raise ConnectionError(f"node {node.id} does not answer SDO: is it powered, on this bus, with this node id?"
                               ) from None
     if device & 0xFFFF != CIA402:
         raise ConnectionError(f"node {node.id} is not a CiA 402 device (device type 0x{device:08X})")
+    if not node.sdo[SUPPORTED_MODES].raw & 1 << (CST - 1):
+        raise ConnectionError(f"node {node.id}: 0x6502 (supported drive modes) lacks cyclic synchronous torque (10)")
     map_pdos(node.rpdo.map, RPDOS)
     map_pdos(node.tpdo.map, TPDOS)
     node.rpdo.save()
     node.tpdo.save()
     node.sdo[CYCLE_PERIOD].raw = round(period * 1e6)
-    return node.sdo[RATED_TORQUE].raw / 1000
+    if options.master_heartbeat is not None:
+        node.sdo[CONSUMER_HEARTBEAT][1].raw = MASTER_ID << 16 | round(options.master_heartbeat * 1000)
+    if options.abort_connection is not None:
+        node.sdo[ABORT_CONNECTION].raw = options.abort_connection
+    return {index: node.sdo[index].raw for index in (RATED_TORQUE, MAX_TORQUE, QUICK_STOP_OPTION,
+                                                      DISABLE_OPERATION_OPTION, STATUSWORD, ERROR_CODE)}
 
 
 class Cia402Drive(Drive):
@@ -151,32 +210,52 @@ class Cia402Drive(Drive):
 
     def __init__(self, scenario: Scenario) -> None:
         super().__init__(scenario)
-        robot = robot_of(scenario)
-        self.settings = settings_of(scenario, robot.dof)
-        self.joints = robot.joint_names
-        self.torque_limit = robot.torque_limit
+        self.robot = robot_of(scenario)
+        self.scenario = scenario
+        self.settings = settings_of(scenario, self.robot.dof)
+        self.scaling = self.settings.scaling
+        self.joints = self.robot.joint_names
+        self.torque_limit = self.robot.torque_limit  # lowered in place to what the servos deliver, before tick 0
         gateway = scenario.gateway.torque_limit  # what the gateway will let through, to check the scaling against
-        self.passed = (self.torque_limit if gateway is None
-                       else np.minimum(self.torque_limit, per_joint(gateway, robot.dof, "gateway.torque_limit")))
+        self.passed = (self.torque_limit.copy() if gateway is None else
+                       np.minimum(self.torque_limit, per_joint(gateway, self.robot.dof, "gateway.torque_limit")))
         self.patience = math.ceil(self.settings.options.enable_timeout / self.period)
         self.network: canopen.Network | None = None
         self.nodes: list[BaseNode402] = []
         self.cycle: Cycle | None = None
-        self.rated = np.zeros(robot.dof)
+        self.heartbeat = None
+        self.read_back: list[dict[int, int]] = []  # per node, what configure() read
+        self.rated = np.zeros(self.robot.dof)  # the motors' [N·m]
         self.commanded: int | None = None  # the controlword sent every tick since `waited` SYNCs
         self.waited = 0
+        self.booted: list[int] = []  # nodes whose boot-up message came after they were configured
+        self.stopped = False
+        self._notes: list[str] = []
+
+    def notes(self) -> list[str]:
+        """What the drive did that the run's log should say (a torque limit capped, a power-on fault reset)."""
+        notes, self._notes = self._notes, []
+        return notes
+
+    # --- before tick 0 ----------------------------------------------------------------------
 
     def enable(self) -> None:
-        """The first time, configure the nodes; then take each servo not standing to SWITCHED ON
-        (the module's docstring says why not further)."""
-        if self.network is None:
+        """The first time, configure and check; then take every servo not standing to OPERATION
+        ENABLED, holding the arm against gravity (the module's docstring says why and how)."""
+        first = self.network is None
+        if first:
             self._open()
-        behind = [node for node in self.nodes if node.state not in STANDING]
-        if behind:
+        behind = [node for node in self.nodes if node.state not in (ENABLED, QUICK_STOP)]
+        if first or behind:
             with cycling(self.network, self.nodes, self.period):
+                self._fresh()
+                if first:
+                    self._check_start()
+                    self._power_on_faults()
                 for node in behind:
                     self._switch_on(node)
-        self.commanded, self.waited = None, 0
+                self._enable_operation(behind)
+        self.commanded, self.waited, self.stopped = None, 0, False
 
     def _open(self) -> None:
         ids = self.settings.node_ids
@@ -185,21 +264,96 @@ class Cia402Drive(Drive):
         for node in self.nodes:
             self.network.add_node(node)
         self.network.connect(**bus_kwargs(self.settings.options, filters(master_hears(ids))))
-        self.rated = np.array([configure(node, self.period) for node in self.nodes])
-        self._check_rated()
+        options = self.settings.options
+        self.read_back = [configure(node, self.period, options) for node in self.nodes]
+        self.rated = np.array([found[RATED_TORQUE] / 1000 for found in self.read_back])
+        self._check_torque()
+        if options.master_heartbeat is not None:  # the servos' 0x1016 watch it, 0x6007 says what they do without
+            self.heartbeat = self.network.send_periodic(HEARTBEAT + MASTER_ID, [OPERATIONAL],
+                                                        options.master_heartbeat / 3)
         for node in self.nodes:
             node.setup_402_state_machine(read_pdos=False)  # the PDOs as mapped: no SDO upload
+            node.nmt.add_heartbeat_callback(lambda state, node_id=node.id: self._heard(node_id, state))
             node.nmt.state = "OPERATIONAL"
         self.cycle = Cycle([pdo for node in self.nodes for pdo in node.tpdo.map.values() if pdo.enabled])
 
-    def _check_rated(self) -> None:
-        expected = self.settings.rated_torque
+    def _heard(self, node_id: int, state: int) -> None:
+        if state == 0:  # a boot-up message: the node reset, its mapping and power state gone
+            self.booted.append(node_id)
+
+    def _check_torque(self) -> None:
+        """0x6076 against plant.options.rated_torque; 0x6071's range and the servo's 0x6072 against
+        the torque limit: the first refuses the run, the second caps the limit and says so."""
+        expected, gear = self.settings.rated_torque, self.scaling.gear
         if expected is not None and not np.allclose(self.rated, expected, rtol=0, atol=5e-4):
-            raise ScenarioError(f"plant.options.rated_torque: {expected.tolist()} N·m, but the servos' 0x6076 say "
-                                f"{self.rated.tolist()} N·m")
-        if unfit := unfit_rated(self.rated, self.passed):
-            raise ScenarioError(f"the torque limit of joints {unfit} exceeds what 0x6071 expresses (32.767 × the "
-                                f"rated torque {self.rated[unfit].tolist()} N·m): lower gateway.torque_limit")
+            wrong = int(np.flatnonzero(~np.isclose(self.rated, expected, rtol=0, atol=5e-4))[0])
+            raise ScenarioError(f"joint {self.joints[wrong]} (node {self.nodes[wrong].id}): 0x6076 (motor rated "
+                                f"torque) = {self.rated[wrong]:g} N·m, plant.options.rated_torque says "
+                                f"{expected[wrong]:g} N·m")
+        if unfit := unfit_rated(self.rated * gear, self.passed):
+            j = unfit[0]
+            raise ScenarioError(f"joint {self.joints[j]} (node {self.nodes[j].id}): its torque limit "
+                                f"{self.passed[j]:g} N·m exceeds what 0x6071 expresses (32.767 × 0x6076 = "
+                                f"{self.rated[j]:g} N·m × gear {gear[j]:g}): lower gateway.torque_limit")
+        most = np.array([found[MAX_TORQUE] for found in self.read_back], dtype=float)
+        cap = torque_cap(self.rated, most, gear)
+        for j in np.flatnonzero(cap < self.torque_limit - 1e-9).tolist():
+            self._notes.append(f"joint {self.joints[j]} (node {self.nodes[j].id}): 0x6072 = {most[j]:g} ‰ × 0x6076 = "
+                               f"{self.rated[j]:g} N·m × gear {gear[j]:g} = {cap[j]:.4g} N·m, below its torque "
+                               f"limit {self.torque_limit[j]:g} N·m: the limit is capped there")
+        # In place: the runtime holds this array from the drive's construction on.
+        np.minimum(self.torque_limit, cap, out=self.torque_limit)
+
+    def _fresh(self) -> None:
+        """Wait for every node's TPDOs of one SYNC of the periodic task (their values then are this moment's)."""
+        for node in self.nodes:
+            for pdo in node.tpdo.map.values():
+                if pdo.enabled and pdo.wait_for_reception(NODE_TIMEOUTS_S["TIMEOUT_CHECK_TPDO"]) is None:
+                    raise TimeoutError(f"node {node.id}: no {pdo.name} (COB-ID 0x{pdo.cob_id:X}) within "
+                                       f"{NODE_TIMEOUTS_S['TIMEOUT_CHECK_TPDO']:g} s of SYNCs")
+
+    def _measured(self) -> tuple[list[int], list[int], np.ndarray, np.ndarray]:
+        increments, units = self._actual(POSITION_ACTUAL), self._actual(VELOCITY_ACTUAL)
+        return increments, units, self.scaling.q(increments), self.scaling.dq(units)
+
+    def _check_start(self) -> None:
+        """Before any servo is enabled: the measured pose against the scenario's start and the joint
+        limits, and the velocity against the change of position over a few SYNCs; a ScenarioError
+        naming the joint, the object and the figures."""
+        increments, units, q, dq = self._measured()
+        tolerance = self.settings.options.start_tolerance
+        hint = "check plant.options.increments_per_revolution, gear_ratio, polarity and position_offset"
+        start = self.scenario.initial.q
+        for j, name in enumerate(self.joints):
+            where = f"joint {name} (node {self.nodes[j].id}): 0x6064 = {increments[j]} increments reads q = {q[j]:.4g} rad"
+            if start is not None and abs(q[j] - start[j]) > tolerance:
+                raise ScenarioError(f"{where}, the scenario starts at initial.q = {start[j]:g} rad (more than "
+                                    f"plant.options.start_tolerance = {tolerance:g} rad apart): {hint}")
+            low, high = self.robot.model.lowerPositionLimit[j], self.robot.model.upperPositionLimit[j]
+            if not low <= q[j] <= high:
+                raise ScenarioError(f"{where}, outside the joint's limits [{low:g}, {high:g}] rad: {hint}")
+        began = time.monotonic()
+        for _ in range(AT_REST_CYCLES):
+            self._fresh()
+        _, after_units, after, after_dq = self._measured()
+        moved = (after - q) / max(time.monotonic() - began, self.period)
+        said = (dq + after_dq) / 2
+        for j, name in enumerate(self.joints):
+            if abs(said[j] - moved[j]) > max(self.settings.options.standstill * 10, 0.5 * abs(moved[j])):
+                raise ScenarioError(f"joint {name} (node {self.nodes[j].id}): 0x606C = {after_units[j]} reads "
+                                    f"q̇ = {said[j]:.4g} rad/s while 0x6064 moves {moved[j]:.4g} rad/s: check "
+                                    "plant.options.velocity_unit and gear_ratio")
+
+    def _power_on_faults(self) -> None:
+        """A servo found in FAULT: refused with its 0x603F, or reset where plant.options.fault_reset says so."""
+        faulted = [node for node in self.nodes if node.state in FAULTS]
+        if not faulted:
+            return
+        found = "; ".join(f"node {node.id} in {node.state}{self._error_code(node)}" for node in faulted)
+        if not self.settings.options.fault_reset:
+            raise RuntimeError(f"at power-on {found}: find its cause, or set plant.options.fault_reset = true to "
+                               "reset it before tick 0")
+        self._notes.append(f"at power-on {found}: reset (plant.options.fault_reset)")
 
     def _switch_on(self, node: BaseNode402) -> None:
         """Mode 10, then to SWITCHED ON through BaseNode402's transitions (a fault reset from FAULT)."""
@@ -212,34 +366,62 @@ class Cia402Drive(Drive):
         except (RuntimeError, ValueError) as err:
             raise RuntimeError(f"node {node.id}: {err}, stuck in {node.state}") from None
 
+    def _enable_operation(self, nodes: list[BaseNode402]) -> None:
+        """Enable operation with the gravity torque of the measured pose as the target, until every
+        servo shows OPERATION ENABLED (its brake open), within plant.options.enable_timeout."""
+        if not nodes:
+            return
+        self._fresh()
+        target = self.scaling.per_mille(self.robot.gravity(self._measured()[2]), self.rated)
+        for node in nodes:
+            node.rpdo_pointers[TARGET_TORQUE].raw = target[self.nodes.index(node)]
+            node.controlword = ENABLE
+        timeout = self.settings.options.enable_timeout
+        deadline = time.monotonic() + timeout
+        while waiting := [node for node in nodes if node.state != ENABLED]:
+            if problems := [f"node {node.id} in {node.state}{self._error_code(node)}" for node in waiting
+                            if node.state in FAULTS]:
+                raise RuntimeError("at enable operation: " + "; ".join(problems))
+            if time.monotonic() > deadline:
+                raise RuntimeError("; ".join(f"node {node.id} in {node.state}, not {ENABLED}, {timeout:g} s after "
+                                             "enable operation (its brake?)" for node in waiting))
+            self._fresh()
+
+    # --- the ticks --------------------------------------------------------------------------
+
     def read(self) -> Reading:
         timeout = self.settings.options.sync_timeout
         self.cycle.start()
         self.network.sync.transmit()
-        if silent := self.cycle.wait(timeout):
+        silent = self.cycle.wait(timeout)
+        if self.booted:
+            raise RuntimeError(", ".join(f"node {node}" for node in sorted(set(self.booted)))
+                               + " sent a boot-up message mid-run: it rebooted, its mapping and power state gone")
+        if silent:
             raise TimeoutError(", ".join(f"{pdo.name} (COB-ID 0x{pdo.cob_id:X})" for pdo in silent)
                                + f" not received within {timeout * 1e3:g} ms of the SYNC")
         self.waited += 1
         if problems := [f"node {node.id} {why}{self._error_code(node)}" for node in self.nodes
                         if (why := trouble(node.state, self.commanded, self.waited, self.patience))]:
             raise RuntimeError("; ".join(problems))
-        s = self.settings
-        return Reading(from_increments(self._actual(POSITION_ACTUAL), s.counts_per_rad),
-                       from_increments(self._actual(VELOCITY_ACTUAL), s.velocity_per_rad_s))
+        _, _, q, dq = self._measured()
+        limited = any(node.statusword & INTERNAL_LIMIT for node in self.nodes)
+        applied = self.scaling.torque(self._actual(TORQUE_ACTUAL), self.rated) if limited else None
+        return Reading(q, dq, applied)
 
     def _actual(self, index: int) -> list[int]:
         return [node.tpdo_values[index] for node in self.nodes]
 
     def _error_code(self, node: BaseNode402) -> str:
-        if node.state not in (FAULT, FAULT_REACTION):
+        if node.state not in FAULTS:
             return ""
         try:
-            return f" (error code 0x{node.sdo[ERROR_CODE].raw:04X})"
-        except SdoCommunicationError:
-            return " (its error code unanswered)"
+            return f" (error code 0x603F = 0x{node.sdo[ERROR_CODE].raw:04X})"
+        except SdoError:
+            return " (its error code 0x603F unanswered)"
 
     def write(self, tau: np.ndarray) -> None:
-        self._command(ENABLE, to_per_mille(tau, self.rated))
+        self._command(ENABLE, self.scaling.per_mille(tau, self.rated))
 
     def hold(self) -> None:
         """Quick stop: each servo stops and holds by its own quick-stop reaction, whose torque is its own (None)."""
@@ -255,26 +437,67 @@ class Cia402Drive(Drive):
             node.controlword = controlword  # into the synchronous RPDO, which BaseNode402 leaves to us to send
             node.rpdo_pointers[CONTROLWORD].pdo_parent.transmit()
 
+    # --- every end ----------------------------------------------------------------------------
+
+    def stop(self) -> None:
+        """The controlled stop (the module's docstring); raises naming every servo that faulted or did not stop."""
+        if self.cycle is None or self.stopped:
+            return
+        self.stopped = True
+        with cycling(self.network, self.nodes, self.period):
+            self._fresh()
+            for node, found in zip(self.nodes, self.read_back):
+                if node.state == ENABLED:
+                    node.rpdo_pointers[TARGET_TORQUE].raw = 0
+                    node.controlword = DISABLE_OPERATION if found[DISABLE_OPERATION_OPTION] == 1 else QUICK_STOP_COMMAND
+            unstopped = self._until_stopped()
+            for node in self.nodes:
+                if node.state in (QUICK_STOP, SWITCHED_ON, "READY TO SWITCH ON") and node not in unstopped:
+                    node.controlword = DISABLE_VOLTAGE  # at rest, or braked by the servo's own 0x605C reaction
+            self._until(lambda node: node.state in (SWITCH_ON_DISABLED, *FAULTS), self.settings.options.stop_timeout)
+        problems = [f"node {node.id} in {node.state}{self._error_code(node)}" for node in self.nodes
+                    if node.state != SWITCH_ON_DISABLED]
+        if problems:
+            raise RuntimeError("at the stop: " + "; ".join(problems) + " (a fault is never reset at the end)")
+
+    def _until_stopped(self) -> list[BaseNode402]:
+        """Under SYNC, until every servo is at its stop's end state (switched off, or SWITCHED ON after
+        its disable operation) or, in QUICK STOP ACTIVE, at rest; returns those that were not in time."""
+        rest = [0] * len(self.nodes)
+        standstill = self.settings.options.standstill
+
+        def stopped(node: BaseNode402) -> bool:
+            j = self.nodes.index(node)
+            rest[j] = rest[j] + 1 if abs(self._measured()[3][j]) < standstill else 0
+            return node.state != ENABLED and (node.state != QUICK_STOP or rest[j] >= AT_REST_CYCLES)
+
+        return self._until(stopped, self.settings.options.stop_timeout)
+
+    def _until(self, done, timeout: float) -> list[BaseNode402]:
+        deadline = time.monotonic() + timeout
+        while (waiting := [node for node in self.nodes if not done(node)]) and time.monotonic() < deadline:
+            self._fresh()
+        return waiting
+
     def close(self) -> None:
-        """Switch the servos off and release the bus. It runs after any error too, so a servo that
-        does not follow is one line on stderr, not an exception that would hide the first one."""
+        """Look at the statuswords afresh, stop what stop() did not, and release the bus. It runs
+        after any error too, so what fails here is one line on stderr, not an exception that would
+        hide the first one."""
         if self.network is None:
             return
         try:
             if self.cycle is not None:
-                self._switch_off()
+                for node in self.nodes:  # fresh, whether or not SYNCs still run
+                    node.tpdo_values[STATUSWORD] = node.sdo[STATUSWORD].raw
+                if any(node.state in (ENABLED, QUICK_STOP) for node in self.nodes):
+                    self.stopped = False
+                    self.stop()
+                for node in self.nodes:
+                    node.nmt.state = "PRE-OPERATIONAL"
+        except Exception as err:  # whatever the bus does now, the bus is still to be released
+            print(f"cia402: at close: {type(err).__name__}: {err}", file=sys.stderr)
         finally:
+            if self.heartbeat is not None:
+                self.heartbeat.stop()
             self.network.disconnect()
             self.network = None
-
-    def _switch_off(self) -> None:
-        # A servo in FAULT stays there for its operator to see: switching it off would reset the fault.
-        on = [node for node in self.nodes if node.state not in (FAULT, FAULT_REACTION, SWITCH_ON_DISABLED)]
-        try:
-            with cycling(self.network, self.nodes, self.period):
-                for node in on:
-                    node.state = SWITCH_ON_DISABLED
-            for node in self.nodes:
-                node.nmt.state = "PRE-OPERATIONAL"
-        except Exception as err:  # whatever the bus does now, the bus is still to be released
-            print(f"cia402: switching the servos off: {type(err).__name__}: {err}", file=sys.stderr)

@@ -31,7 +31,7 @@ from ctm.common.drive import Drive, DriveFault, Reading
 from ctm.common.keys import rearm_key
 from ctm.common.loop import DelayLine, PlantSide
 from ctm.common.messages import CODECS, TICK_KINDS, State, Torque, Truth
-from ctm.common.scenario import Scenario
+from ctm.common.scenario import Scenario, ScenarioError
 from ctm.common.setup import robot_of
 from ctm.runtime.clock import wait_until
 from ctm.runtime.scheduling import tighten_timer_slack
@@ -56,6 +56,8 @@ class Supervised:
     def _call(self, method: str, *args):
         try:
             return getattr(self.drive, method)(*args)
+        except ScenarioError:  # the drive finds the scenario wrong for its hardware (units, limits): exit 2
+            raise
         except Exception as err:  # whatever the drive raises stops the run, cleanly and named
             raise DriveFault(f"drive {self.name}: {method}() raised {type(err).__name__}: {err}") from err
 
@@ -73,6 +75,12 @@ class Supervised:
 
     def ground_truth(self):
         return self._call("ground_truth")
+
+    def stop(self) -> None:
+        self._call("stop")
+
+    def notes(self) -> list[str]:
+        return self._call("notes")
 
     def close(self) -> None:
         self._call("close")
@@ -227,14 +235,20 @@ def serve(node: Node, plant: PlantSide, out: Outputs, progress: Progress, peer_t
         tighten_timer_slack()
     try:
         plant.drive.enable()  # in here: a drive that cannot start (a servo off the bus) aborts the run, named
+        publish_notes(node, plant)
         start = time.perf_counter_ns() + round(scenario.period * 1e9)  # tick 0, a period from now
         wall = start + time.time_ns() - time.perf_counter_ns()
         node.event(0.0, "start", f"{plant.steps} ticks, {scenario.clock.mode}", 0, wall_ns=wall, channels=channels)
         loop = (run_realtime(node, plant, out, progress, start) if realtime
                 else run_lockstep(node, plant, out, progress, peer_timeout))
-    except (PeerError, Stopped, DriveFault) as err:
+        plant.drive.stop()  # the controlled stop, before the closing Event: a fault there aborts the run
+        publish_notes(node, plant)
+    except (PeerError, Stopped, DriveFault, ScenarioError) as err:
         try_to_hold(plant.drive)  # whatever ended the run, the arm is left in the drive's safe state
-        node.event(plant.t, "aborted", str(err) or "stopped by a signal", plant.k, counts=plant.final_counts())
+        stopped = try_to_stop(plant.drive)
+        publish_notes(node, plant)
+        detail = "; ".join(filter(None, [str(err) or "stopped by a signal", stopped]))
+        node.event(plant.t, "aborted", detail, plant.k, counts=plant.final_counts())
         leave_after_the_recorder(node)
         raise
     node.event(plant.t, "end", f"{plant.k} ticks", plant.k, counts=plant.final_counts(**loop))
@@ -259,6 +273,23 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, key: bytes, peer_ti
             serve(node, plant, out, Progress(plant.steps, progress), peer_timeout)
     finally:
         drive.close()
+
+
+def publish_notes(node: Node, plant: PlantSide) -> None:
+    try:
+        for note in plant.drive.notes():
+            node.event(plant.t, "drive", note, plant.k)
+    except DriveFault as err:
+        print(f"plant: {err}", file=sys.stderr)
+
+
+def try_to_stop(drive: Supervised) -> str:
+    """The drive's controlled stop after the run ended otherwise; what went wrong in it ("": nothing)."""
+    try:
+        drive.stop()
+    except (DriveFault, ScenarioError) as err:
+        return str(err)
+    return ""
 
 
 def try_to_hold(drive: Supervised) -> None:

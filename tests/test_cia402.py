@@ -22,12 +22,11 @@ from canopen.profiles.p402 import BaseNode402, State402
 from ctm.common.scenario import ScenarioError, load_scenario
 from ctm.runtime.log import read_log
 from ctm.services.cia402.dictionary import RPDOS, TPDOS, map_pdos, servo_dictionary
-from ctm.services.cia402.drive import Cia402Drive, trouble, unfit_rated
+from ctm.services.cia402.drive import Cia402Drive, torque_cap, trouble, unfit_rated
 from ctm.services.cia402.emulator import Process, motion
 from ctm.services.cia402.power import (ENABLED, FAULT, QUICK_STOP, READY, SWITCH_ON_DISABLED, SWITCHED_ON, command_of,
                                    next_state, statusword)
-from ctm.services.cia402.settings import (default_rated_torque, from_increments, from_per_mille, settings_of,
-                                      to_increments, to_per_mille)
+from ctm.services.cia402.settings import default_rated_torque, settings_of, to_per_mille
 from test_services import PATIENT_WATCHDOG, assert_all_end_cleanly, started_run, stop_controller_for
 
 RATE = ("clock.rate=250",)
@@ -46,7 +45,10 @@ def sets_of(assignments: list[str]) -> list[str]:
 @pytest.mark.parametrize(("sets", "message"), [
     (options(chanel="can0"), "plant.options.chanel: unknown option; the options are interface, channel"),
     (options(port="x"), "plant.options.port: Expected `int | null`, got `str`"),
-    (options(counts_per_rad="[1, 2, 3]"), "plant.options.counts_per_rad: expected 1 or 2 values"),
+    (options(gear_ratio="[1, 2, 3]"), "plant.options.gear_ratio: expected 1 or 2 values"),
+    (options(polarity="[1, 0]"), "plant.options.polarity: 1 or -1 per joint, got [1.0, 0.0]"),
+    (options(velocity_unit="rpms"), "plant.options.velocity_unit: Invalid enum value 'rpms': one of 'increments/s', 'rpm', '0.1 rpm'"),
+    (options(sync_timeout=0.1, sync_watchdog=0.03), "plant.options.sync_timeout: 0.1 s is not below the servos' SYNC"),
     (options(node_ids="[1, 1]"), "plant.options.node_ids: expected 2 distinct node ids in 1…127, got [1, 1]"),
     (options(rated_torque=-1), "plant.options.rated_torque: must be positive"),
     (options(sync_timeout=0), "plant.options.sync_timeout: must be positive"),
@@ -58,27 +60,44 @@ def test_a_bad_option_is_one_error_naming_it(sets: list[str], message: str) -> N
 
 
 def test_the_options_default_to_one_node_per_joint_and_a_20_bit_encoder() -> None:
-    settings = settings_of(load_scenario("paper-2link", options(velocity_per_rad_s="[1000, 2000]")), 2)
+    settings = settings_of(load_scenario("paper-2link"), 2)
     assert settings.node_ids == [1, 2] and settings.rated_torque is None
-    np.testing.assert_allclose(settings.counts_per_rad, 2**20 / (2 * np.pi))
-    np.testing.assert_array_equal(settings.velocity_per_rad_s, [1000, 2000])
+    np.testing.assert_allclose(settings.scaling.counts_per_rad, 2**20 / (2 * np.pi))
+    np.testing.assert_allclose(settings.scaling.velocity_per_rad_s, 2**20 / (2 * np.pi))
+
+
+GEARED = options(gear_ratio=10, increments_per_revolution=2**17, velocity_unit='"0.1 rpm"')
+
+
+def test_a_geared_joint_in_vendor_units_converts_through_the_gear_polarity_and_offset() -> None:
+    scaling = settings_of(load_scenario("paper-2link", [*GEARED, *options(polarity="[1, -1]",
+                                                                          position_offset="[0, 0.5]")]), 2).scaling
+    # One joint revolution is ten motor revolutions of 2¹⁷ increments; 1 rad/s of the joint is 10/2π rev/s of the motor.
+    assert scaling.increments(np.array([2 * np.pi, 0.5])) == [10 * 2**17, 0]
+    np.testing.assert_allclose(scaling.q([2**17, -2**17]), [2 * np.pi / 10, 0.5 + 2 * np.pi / 10])
+    assert scaling.velocity_units(np.array([1.0, -1.0])) == [round(6000 / (2 * np.pi))] * 2
+    np.testing.assert_allclose(scaling.dq([955, 955]), [955 / 954.93, -955 / 954.93], rtol=1e-4)
+    rated = np.array([0.5, 0.5])  # the motor's: 5 N·m at the joint
+    assert scaling.per_mille(np.array([5.0, 5.0]), rated) == [1000, -1000]
+    np.testing.assert_allclose(scaling.torque([500, 500], rated), [2.5, -2.5])
 
 
 def test_torques_become_per_mille_of_the_rated_torque_rounded_and_within_int16() -> None:
     rated = default_rated_torque(np.array([50.0, 12.0]))
     np.testing.assert_array_equal(rated, [1.526, 0.367])  # whole mN·m, as 0x6076 holds it
+    np.testing.assert_array_equal(default_rated_torque(np.array([50.0]), 10.0), [0.153])  # the motor's, behind a gear
     assert to_per_mille(np.array([50.0, 12.0]), rated) == [32765, 32698]  # the limit fits in INT16
     assert to_per_mille(np.array([0.0007, -0.0008]), np.array([1.0, 1.0])) == [1, -1]
     assert to_per_mille(np.array([1e3, -1e3]), rated) == [32767, -32768]
-    assert from_per_mille(-500, 1.526) == pytest.approx(-0.763)
     assert unfit_rated(rated, np.array([50.0, 12.0])) == [] and unfit_rated(rated, np.array([50.1, 12.0])) == [0]
+    np.testing.assert_allclose(torque_cap(np.array([0.153]), np.array([3000.0]), np.array([10.0])), [4.59])
 
 
 def test_positions_and_velocities_travel_as_int32_increments() -> None:
-    per_rad = 2**20 / (2 * np.pi)
-    counts = [to_increments(q, per_rad) for q in (0.1, -3.0)]
-    np.testing.assert_allclose(from_increments(counts, per_rad), [0.1, -3.0], atol=0.5 / per_rad)
-    assert to_increments(1e6, per_rad) == 2**31 - 1 and to_increments(-1e6, per_rad) == -(2**31)
+    scaling = settings_of(load_scenario("paper-2link"), 2).scaling
+    counts = scaling.increments(np.array([0.1, -3.0]))
+    np.testing.assert_allclose(scaling.q(counts), [0.1, -3.0], atol=0.5 / scaling.counts_per_rad[0])
+    assert scaling.increments(np.array([1e6, -1e6])) == [2**31 - 1, -(2**31)]
 
 
 def test_the_power_state_machine_takes_each_of_canopens_transitions_to_where_canopen_expects() -> None:
@@ -136,7 +155,7 @@ def test_each_cyclic_pdo_fits_a_classic_can_frame() -> None:
     map_pdos(node.tpdo.map, TPDOS)
     enabled = {pdo.cob_id: pdo.length for maps in (node.rpdo.map, node.tpdo.map) for pdo in maps.values()
                if pdo.enabled}
-    assert enabled == {0x205: 40, 0x185: 56, 0x285: 32}  # bits; the other six PDOs disabled
+    assert enabled == {0x205: 40, 0x185: 56, 0x285: 48}  # bits; the other six PDOs disabled
 
 
 # --- against emulated servos --------------------------------------------------------------------
@@ -144,8 +163,8 @@ def test_each_cyclic_pdo_fits_a_classic_can_frame() -> None:
 class Servos(Process):
     """The emulator process for paper-2link, on a bus of its own."""
 
-    def __init__(self, sets: list[str]) -> None:
-        super().__init__("paper-2link", sets)
+    def __init__(self, sets: list[str], args: tuple[str, ...] = ()) -> None:
+        super().__init__("paper-2link", sets, args)
         assert self.ready.startswith("ready: 2 servos (nodes 1, 2) of two-link"), self.ready
 
     def pause(self) -> None:
@@ -156,20 +175,32 @@ class Servos(Process):
             time.sleep(0.001)
 
 
-def test_the_drive_resets_the_fault_enables_quick_stops_re_arms_and_names_a_silent_node() -> None:
+BRAKE = ("--brake-ms", "40")
+
+
+@pytest.mark.processes
+@pytest.mark.realtime
+def test_a_power_on_fault_is_refused_or_reset_by_option_and_the_drive_enables_quick_stops_re_arms() -> None:
     """Against the emulator process, without Zenoh: the drive's calls as the runtime makes them."""
-    with Servos([*RATE]) as servos:
-        drive = Cia402Drive(load_scenario("paper-2link", servos.sets))
+    with Servos([*RATE], ("--fault", "1:power-on", *BRAKE)) as servos:
+        refusing = Cia402Drive(load_scenario("paper-2link", servos.sets))
         try:
-            drive.enable()
-            assert [node.state for node in drive.nodes] == [SWITCHED_ON] * 2
+            with pytest.raises(RuntimeError, match=r"at power-on node 1 in FAULT \(error code 0x603F = 0x3220\): "
+                                                   "find its cause, or set plant.options.fault_reset = true"):
+                refusing.enable()
+        finally:
+            refusing.close()
+        drive = Cia402Drive(load_scenario("paper-2link", [*servos.sets, *options(fault_reset="true")]))
+        try:
+            drive.enable()  # returns once the brakes are open
+            assert [node.state for node in drive.nodes] == [ENABLED] * 2
+            assert any("node 1 in FAULT (error code 0x603F = 0x3220): reset" in note for note in drive.notes())
             np.testing.assert_allclose(drive.rated, [1.526, 1.526])
             first = drive.read()
-            np.testing.assert_allclose(first.q, [0.1, 0.0], atol=1e-5)  # the scenario's initial q, braked
+            np.testing.assert_allclose(first.q, [0.1, 0.0], atol=0.1)  # held by the nominal gravity, not braked
             for _ in range(3):
                 reading = drive.read()
                 drive.write(np.array([1.0, 0.0]))
-            assert [node.state for node in drive.nodes] == [ENABLED] * 2
             drive.hold()
             drive.read()
             assert [node.state for node in drive.nodes] == [QUICK_STOP] * 2
@@ -180,22 +211,25 @@ def test_the_drive_resets_the_fault_enables_quick_stops_re_arms_and_names_a_sile
             servos.pause()
             try:
                 with pytest.raises(TimeoutError, match=r"TxPDO1_node1 \(COB-ID 0x181\), TxPDO2_node1 .* not received "
-                                                       r"within 100 ms of the SYNC"):
+                                                       r"within 50 ms of the SYNC"):
                     drive.read()
             finally:
                 servos.proc.send_signal(signal.SIGCONT)
+            drive.stop()
         finally:
             drive.close()
         said = servos.stop()
     assert reading.dq is not None and np.all(np.isfinite(reading.dq))
+    assert said.count("(fault reset)") == 1  # node 1's, once the option said so; never at the end
     for node in (1, 2):
-        for change in ("FAULT -> SWITCH ON DISABLED (fault reset)", "SWITCHED ON -> OPERATION ENABLED",
-                       "OPERATION ENABLED -> QUICK STOP ACTIVE", "QUICK STOP ACTIVE -> OPERATION ENABLED",
-                       "OPERATION ENABLED -> SWITCH ON DISABLED"):  # the last: close()
+        for change in ("SWITCHED ON -> OPERATION ENABLED", "OPERATION ENABLED -> QUICK STOP ACTIVE",
+                       "QUICK STOP ACTIVE -> OPERATION ENABLED", "OPERATION ENABLED -> SWITCHED ON (brake closed)",
+                       "SWITCHED ON -> SWITCH ON DISABLED"):  # the last two: the stop
             assert f"node {node}: {change}" in said, said
 
 
-def test_a_node_that_does_not_answer_is_named() -> None:
+@pytest.mark.processes
+def test_a_node_that_does_not_answer_and_an_sdo_abort_are_named() -> None:
     with Servos([*RATE]) as servos:
         drive = Cia402Drive(load_scenario("paper-2link", [*servos.sets, *options(node_ids="[1, 7]")]))
         try:
@@ -203,7 +237,72 @@ def test_a_node_that_does_not_answer_is_named() -> None:
                 drive.enable()
         finally:
             drive.close()
+        drive = Cia402Drive(load_scenario("paper-2link", [*servos.sets, "clock.rate=200"]))
+        try:
+            with pytest.raises(ConnectionError, match=r"node 1: SDO write of 0x1006:00 = 5000 failed: Code 0x06090030"):
+                drive.enable()
+        finally:
+            drive.close()
         servos.stop()
+
+
+@pytest.mark.processes
+@pytest.mark.realtime
+def test_the_masters_loss_is_supervised_by_the_servos_and_a_reboot_is_named() -> None:
+    """The drive stops sending (SYNC and heartbeat): the servos' heartbeat consumer quick-stops them
+    (0x6007 = 3) before their SYNC watchdog faults them; a node that reboots is named by its boot-up."""
+    with Servos([*RATE], ("--sync-watchdog-ms", "400", "--reboot", "1:30")) as servos:
+        drive = Cia402Drive(load_scenario("paper-2link", [*servos.sets, *options(master_heartbeat=0.15)]))
+        try:
+            drive.enable()
+            with pytest.raises(RuntimeError, match="node 1 sent a boot-up message mid-run: it rebooted"):
+                for _ in range(60):
+                    drive.write(drive.robot.gravity(drive.read().q))
+        finally:
+            drive.close()
+        drive = Cia402Drive(load_scenario("paper-2link", [*servos.sets, *options(master_heartbeat=0.15,
+                                                                                start_tolerance=1)]))
+        try:
+            drive.enable()
+            drive.heartbeat.stop()  # the master frozen: neither heartbeat nor SYNC
+            time.sleep(1.0)
+        finally:
+            drive.close()
+        said = servos.stop()
+    assert "node 1: reboots" in said
+    for node in (1, 2):
+        assert f"node {node}: OPERATION ENABLED -> QUICK STOP ACTIVE (the master's heartbeat lost)" in said, said
+
+
+def runs(tmp_path: Path, sets: list[str], drive: str = "cia402") -> tuple[dict, subprocess.CompletedProcess]:
+    out = subprocess.run([sys.executable, "-m", "ctm.cli", "run", "paper-2link", "--mode", "realtime",
+                          "--drive", drive, *sets_of(sets), "--out", str(tmp_path), "--json"],
+                         capture_output=True, text=True, timeout=180)
+    return json.loads(out.stdout), out
+
+
+def end_event(result: dict) -> dict:
+    return next(e for e in read_log(Path(result["mcap"])).events if e["source"] == "plant" and e["kind"] in
+                ("end", "aborted"))
+
+
+@pytest.mark.processes
+@pytest.mark.realtime
+def test_a_geared_servo_in_vendor_units_tracks_as_the_simulator_and_wrong_units_are_refused(tmp_path: Path) -> None:
+    sets = [*RATE, "duration=3", *PATIENT_WATCHDOG]
+    baseline, _ = runs(tmp_path, sets, "pinocchio")
+    with Servos([*sets, *GEARED], BRAKE) as servos:
+        geared, out = runs(tmp_path, servos.sets)
+        wrong, refused = runs(tmp_path, [*servos.sets, *options(increments_per_revolution=2**20)])
+        said = servos.stop()
+    assert geared["outcome"] in ("ok", "degraded"), out.stderr
+    ratio = geared["rms_tracking_error"] / baseline["rms_tracking_error"]
+    assert 0.9 < ratio < 1.1, (geared["rms_tracking_error"], baseline["rms_tracking_error"])
+    assert wrong["outcome"] == "aborted"
+    assert ("joint joint1 (node 1): 0x6064 = 20861 increments reads q = 0.0125 rad, the scenario starts at "
+            "initial.q = 0.1 rad") in end_event(wrong)["detail"]
+    assert "exited with code 2" in refused.stderr or "(code 2)" in refused.stderr or wrong.get("failed"), refused.stderr
+    assert said.count("SWITCHED ON -> OPERATION ENABLED") == 2  # the geared run's; never in the refused one
 
 
 def measured_velocities(mcap: Path) -> dict[int, list[float]]:
@@ -217,7 +316,7 @@ def measured_velocities(mcap: Path) -> dict[int, list[float]]:
 
 def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: Path) -> None:
     sets = [*RATE, "duration=3", *PATIENT_WATCHDOG]
-    with Servos(sets) as servos:
+    with Servos(sets, BRAKE) as servos:
         out = subprocess.run([sys.executable, "-m", "ctm.cli", "run", "paper-2link", "--mode", "realtime",
                               "--drive", "cia402", *sets_of(servos.sets),
                               "--out", str(tmp_path), "--json"], capture_output=True, text=True, timeout=180)
@@ -228,7 +327,10 @@ def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: 
     log = read_log(Path(result["mcap"]))
     assert log.complete and log.counts["truth"] == 0 and log.trace.ticks >= 0.95 * 750  # realtime may drop a few
     assert [e["kind"] for e in log.events if e["source"] == "plant"] == ["start", "end"]
-    assert said.count("(fault reset)") == 2 and said.count("SWITCHED ON -> OPERATION ENABLED") == 2
+    assert "(fault reset)" not in said and said.count("SWITCHED ON -> OPERATION ENABLED") == 2
+    for node in (1, 2):  # the stop at the end: the servo stops and closes its brake before the torque goes off
+        assert f"node {node}: OPERATION ENABLED -> SWITCHED ON (brake closed)" in said, said
+    assert " rad/s" not in said  # no torque went off on a turning joint
     # The pinocchio drive's steady-state error is ~0.02 and 0.03 rad here; a loaded machine misses more.
     assert max(result["steady_state_error"]) < 0.1, result
     measured = measured_velocities(Path(result["mcap"]))

@@ -67,7 +67,7 @@ MODES = (0, CST)  # no mode yet, or cyclic synchronous torque
 VALUE_RANGE_EXCEEDED = 0x06090030  # SDO abort code
 Motion = Literal["torque", "hold", "free", "brake"]
 TORQUE_STATES = (ENABLED, QUICK_STOP)
-AT_REST = 0.01  # [rad/s]: where a disable operation's stop ends and the brake starts closing
+AT_REST = 0.1  # [rad/s]: where a disable operation's stop ends and the brake starts closing
 
 
 class Fault(msgspec.Struct, frozen=True):
@@ -312,6 +312,7 @@ class Emulator:
                              round(scenario.period * 1e6), behaviour)
                        for node_id, torque in zip(settings.node_ids, self.rated.tolist())]
         self.last_sync = self.last_move = self.last_heartbeat = time.monotonic()
+        self.braked = True
         self.network.subscribe(0, self.on_nmt)  # after each node's own NMT handler: sees the new state
         self.network.subscribe(SYNC, self.on_sync)
         self.network.subscribe(HEARTBEAT + MASTER_ID, self.on_heartbeat)
@@ -335,6 +336,7 @@ class Emulator:
                 servo.take_in()
             reading = self.arm.read()
             dq = reading.dq if reading.dq is not None else self.arm.physics.dq  # a servo measures it either way
+            dq = dq * 0 if self.braked else dq
             for servo, increments, velocity, speed in zip(self.servos, self.scaling.increments(reading.q),
                                                           self.scaling.velocity_units(dq), dq.tolist()):
                 servo.speed = speed
@@ -345,10 +347,14 @@ class Emulator:
 
     def _watch(self) -> None:
         """The SYNC watchdog, the master's heartbeat, and the arm's motion while SYNCs are late."""
+        woke = time.monotonic()
         while self.running:
             time.sleep(self.period / 2)
             with self.lock:
-                now = time.monotonic()
+                now, slept = time.monotonic(), time.monotonic() - woke
+                woke = now
+                if slept > 10 * self.period:  # the emulator itself was stopped (SIGSTOP): it cannot judge the bus
+                    self.last_sync = self.last_heartbeat = now
                 silent = now - self.last_sync
                 watchdog = self.behaviour.sync_watchdog_s
                 for servo in self.servos:
@@ -367,7 +373,8 @@ class Emulator:
         self.last_move = time.monotonic()
         how = [servo.motion for servo in self.servos]
         q, dq = self.arm.physics.q, self.arm.physics.dq
-        if "brake" in how:
+        self.braked = "brake" in how
+        if self.braked:
             for servo in self.servos:
                 servo.applied, servo.limited, servo.held_at = 0, False, None
             return

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import re
-from typing import Literal
+from typing import Literal, get_args, get_type_hints
 
 import canopen
 import msgspec
@@ -57,7 +57,7 @@ class Options(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, frozen=T
     abort_connection: Literal[0, 1, 2, 3] | None = 3  # 0x6007 written: 1 fault, 2 disable voltage, 3 quick stop
     enable_timeout: float = 0.5  # enable operation → OPERATION ENABLED [s] (a real servo releases its brake)
     stop_timeout: float = 2.0  # the end's controlled stop → each servo at rest and switched off [s]
-    standstill: float = 0.01  # |q̇| below which a joint is at rest [rad/s]
+    standstill: float = 0.1  # |q̇| below which a joint is at rest [rad/s] (a held joint still yields to disturbances)
 
 
 class Scaling(msgspec.Struct, frozen=True):
@@ -106,6 +106,10 @@ def _named(err: msgspec.ValidationError) -> str:
     if unknown := re.search(r"unknown field `(.+?)`", text):
         return f"plant.options.{unknown[1]}: unknown option; the options are {', '.join(Options.__struct_fields__)}"
     what, _, where = text.partition(" - at `$")
+    field = where.rstrip("`").lstrip(".")
+    if what.startswith("Invalid enum value") and field in Options.__annotations__:
+        allowed = get_args(get_type_hints(Options)[field])
+        what += f": one of {', '.join(repr(value) for value in get_args(allowed[0]) or allowed if value is not None)}"
     return f"plant.options{where.rstrip('`')}: {what}"
 
 

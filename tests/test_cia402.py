@@ -278,12 +278,7 @@ def runs(tmp_path: Path, sets: list[str], drive: str = "cia402") -> tuple[dict, 
     out = subprocess.run([sys.executable, "-m", "ctm.cli", "run", "paper-2link", "--mode", "realtime",
                           "--drive", drive, *sets_of(sets), "--out", str(tmp_path), "--json"],
                          capture_output=True, text=True, timeout=180)
-    return json.loads(out.stdout), out
-
-
-def end_event(result: dict) -> dict:
-    return next(e for e in read_log(Path(result["mcap"])).events if e["source"] == "plant" and e["kind"] in
-                ("end", "aborted"))
+    return (json.loads(out.stdout) if out.stdout else {}), out
 
 
 @pytest.mark.processes
@@ -298,10 +293,10 @@ def test_a_geared_servo_in_vendor_units_tracks_as_the_simulator_and_wrong_units_
     assert geared["outcome"] in ("ok", "degraded"), out.stderr
     ratio = geared["rms_tracking_error"] / baseline["rms_tracking_error"]
     assert 0.9 < ratio < 1.1, (geared["rms_tracking_error"], baseline["rms_tracking_error"])
-    assert wrong["outcome"] == "aborted"
+    # Refused before tick 0: the plant exits 2 with one line, the run has no tick to log.
+    assert not wrong and refused.returncode == 1 and "plant exited with 2" in refused.stderr, refused.stderr
     assert ("joint joint1 (node 1): 0x6064 = 20861 increments reads q = 0.0125 rad, the scenario starts at "
-            "initial.q = 0.1 rad") in end_event(wrong)["detail"]
-    assert "exited with code 2" in refused.stderr or "(code 2)" in refused.stderr or wrong.get("failed"), refused.stderr
+            "initial.q = 0.1 rad") in refused.stderr
     assert said.count("SWITCHED ON -> OPERATION ENABLED") == 2  # the geared run's; never in the refused one
 
 

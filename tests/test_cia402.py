@@ -287,16 +287,18 @@ def test_a_geared_servo_in_vendor_units_tracks_as_the_simulator_and_wrong_units_
     sets = [*RATE, "duration=3", *PATIENT_WATCHDOG]
     baseline, _ = runs(tmp_path, sets, "pinocchio")
     with Servos([*sets, *GEARED], BRAKE) as servos:
-        geared, out = runs(tmp_path, servos.sets)
+        # First, while the arm is where the scenario starts: the run stops it at its end pose.
         wrong, refused = runs(tmp_path, [*servos.sets, *options(increments_per_revolution=2**20)])
+        geared, out = runs(tmp_path, servos.sets)
         said = servos.stop()
     assert geared["outcome"] in ("ok", "degraded"), out.stderr
-    ratio = geared["rms_tracking_error"] / baseline["rms_tracking_error"]
-    assert 0.9 < ratio < 1.1, (geared["rms_tracking_error"], baseline["rms_tracking_error"])
+    ratio = np.array(geared["rms_tracking_error"]) / np.array(baseline["rms_tracking_error"])
+    assert np.all((0.9 < ratio) & (ratio < 1.1)), (geared["rms_tracking_error"], baseline["rms_tracking_error"])
     # Refused before tick 0: the plant exits 2 with one line, the run has no tick to log.
     assert not wrong and refused.returncode == 1 and "plant exited with 2" in refused.stderr, refused.stderr
-    assert ("joint joint1 (node 1): 0x6064 = 20861 increments reads q = 0.0125 rad, the scenario starts at "
-            "initial.q = 0.1 rad") in refused.stderr
+    said_by_plant = "".join(refused.stderr.split())  # the console wraps long lines, wherever
+    assert "".join(("joint joint1 (node 1): 0x6064 = 20861 increments reads q = 0.0125 rad, the scenario starts at "
+                    "initial.q = 0.1 rad").split()) in said_by_plant, refused.stderr
     assert said.count("SWITCHED ON -> OPERATION ENABLED") == 2  # the geared run's; never in the refused one
 
 

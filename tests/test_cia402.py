@@ -8,6 +8,7 @@ machine (benchmarks/cia402.py measures what it sustains)."""
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -302,6 +303,39 @@ def test_a_geared_servo_in_vendor_units_tracks_as_the_simulator_and_wrong_units_
     assert said.count("SWITCHED ON -> OPERATION ENABLED") == 2  # the geared run's; never in the refused one
 
 
+SPEED = re.compile(r"node (\d): (.+?) -> (.+?) at (-?[\d.]+) rad/s")
+
+
+def torque_off_speeds(said: str, nodes: tuple[int, ...] = (1, 2)) -> list[float]:
+    """How fast the joints of `nodes` turned where the emulator took their torque off before a brake held."""
+    return [abs(float(match[4])) for match in SPEED.finditer(said) if int(match[1]) in nodes]
+
+
+@pytest.mark.processes
+@pytest.mark.realtime
+@pytest.mark.parametrize(("fault", "where"), [
+    ("2:stop", "at the stop: node 2 in FAULT (error code 0x603F = 0x2310)"),
+    ("2:250", "node 2 in FAULT (error code 0x603F = 0x2310)"),
+])
+def test_a_fault_at_the_end_or_mid_run_aborts_the_run_naming_it_and_the_healthy_servo_stops_under_sync(
+        tmp_path: Path, fault: str, where: str) -> None:
+    sets = [*RATE, "duration=2", *PATIENT_WATCHDOG]
+    with Servos(sets, (*BRAKE, "--fault", fault)) as servos:
+        result, out = runs(tmp_path, servos.sets)
+        said = servos.stop()
+    assert result["outcome"] == "aborted" and where in result["reason"], (result.get("reason"), out.stderr)
+    closing = [e for e in read_log(Path(result["mcap"])).events if e["source"] == "plant"][-1]
+    assert closing["kind"] == "aborted" and where in closing["detail"]
+    # The healthy servo: its own stop (disable operation, brake closed) at the end; after the other's
+    # fault mid-run the runtime's quick stop, then switched off once at rest, both under SYNC.
+    stopped = (("OPERATION ENABLED -> SWITCHED ON (brake closed)", "SWITCHED ON -> SWITCH ON DISABLED")
+               if fault.endswith("stop") else
+               ("OPERATION ENABLED -> QUICK STOP ACTIVE", "QUICK STOP ACTIVE -> SWITCH ON DISABLED"))
+    assert all(f"node 1: {change}" in said for change in stopped), said
+    assert max(torque_off_speeds(said, (1,)), default=0.0) < 0.1, said
+    assert "(fault reset)" not in said and "node 2: FAULT ->" not in said  # never reset, left for its operator
+
+
 def measured_velocities(mcap: Path) -> dict[int, list[float]]:
     """Each State's dq by its seq, from the MCAP (the trace of a drive without truth has none)."""
     from mcap.reader import make_reader
@@ -327,7 +361,7 @@ def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: 
     assert "(fault reset)" not in said and said.count("SWITCHED ON -> OPERATION ENABLED") == 2
     for node in (1, 2):  # the stop at the end: the servo stops and closes its brake before the torque goes off
         assert f"node {node}: OPERATION ENABLED -> SWITCHED ON (brake closed)" in said, said
-    assert " rad/s" not in said  # no torque went off on a turning joint
+    assert not torque_off_speeds(said)  # no torque went off before a brake held
     # The pinocchio drive's steady-state error is ~0.02 and 0.03 rad here; a loaded machine misses more.
     assert max(result["steady_state_error"]) < 0.1, result
     measured = measured_velocities(Path(result["mcap"]))
@@ -349,6 +383,8 @@ def test_a_hung_controller_makes_the_drive_quick_stop_and_the_servos_hold(tmp_pa
     assert "without a valid torque" in trip["detail"]
     for node in (1, 2):
         assert f"node {node}: OPERATION ENABLED -> QUICK STOP ACTIVE" in said
+        assert f"node {node}: QUICK STOP ACTIVE -> SWITCH ON DISABLED" in said  # the end: off once at rest
+    assert torque_off_speeds(said) and max(torque_off_speeds(said)) < 0.1, said
     trace = log.trace
     after = trace.seq > trip["seq"] + 2  # the quick stop takes effect at the SYNC after hold()
     assert trace.safe[trace.seq > trip["seq"]].all() and after.sum() > 100

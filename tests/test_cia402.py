@@ -20,6 +20,8 @@ import numpy as np
 import pytest
 from canopen.profiles.p402 import BaseNode402, State402
 
+from ctm.common.drive import Drive, Reading
+from ctm.common.loop import PlantSide
 from ctm.common.scenario import ScenarioError, load_scenario
 from ctm.runtime.log import read_log
 from ctm.services.cia402.dictionary import RPDOS, TPDOS, map_pdos, servo_dictionary
@@ -139,6 +141,8 @@ def test_a_run_stops_on_a_fault_or_a_servo_that_does_not_enable_and_not_on_a_saf
     assert trouble(SWITCHED_ON, enable, 10, 10) is None  # a real servo's brake takes its time
     assert trouble(SWITCHED_ON, enable, 11, 10) == ("in SWITCHED ON, not OPERATION ENABLED, 11 cycles after "
                                                     "enable operation")
+    assert trouble(QUICK_STOP, enable, 11, 10).endswith("(by itself: its 0x6007 reaction to the master's heartbeat "
+                                                         "lost?)")
     assert trouble(SWITCH_ON_DISABLED, quick_stop, 100, 10) is None  # a quick stop that ends switched off
     assert trouble(SWITCHED_ON, None, 100, 10) is None  # enabled, before the first torque
 
@@ -148,6 +152,38 @@ def test_the_emulated_arm_moves_only_with_every_servo_on() -> None:
     assert motion([ENABLED, QUICK_STOP], [10, 10]) == "hold"
     assert motion([ENABLED, SWITCHED_ON], [10, 10]) == "brake"
     assert motion([ENABLED, ENABLED], [10, 0]) == "brake"
+
+
+class Limiting(Drive):
+    """A drive whose servo applies half of what it is given from tick 2 on, and says so."""
+
+    latency = 1
+
+    def __init__(self, scenario) -> None:
+        super().__init__(scenario)
+        self.joints, self.torque_limit, self.k, self.given = ["a", "b"], np.array([50.0, 50.0]), 0, np.zeros(2)
+
+    def read(self) -> Reading:
+        self.k += 1
+        return Reading(np.array([0.1, 0.0]), None, self.given / 2 if self.k > 2 else None)
+
+    def write(self, tau: np.ndarray) -> None:
+        self.given = tau
+
+    def hold(self) -> None:
+        return None
+
+
+def test_a_torque_the_drive_measured_as_applied_is_what_the_state_reports() -> None:
+    plant = PlantSide(load_scenario("paper-2link"), Limiting(load_scenario("paper-2link")))
+    states = []
+    for _ in range(4):
+        plant.sample()
+        states.append(plant.state())
+        plant.apply(None)
+    assert [s.applied_as for s in states] == ["initial", "initial", "clamped", "clamped"]
+    gravity = np.array(states[0].applied)
+    np.testing.assert_allclose(states[2].applied, gravity / 2)  # what the servo said, not the gateway's torque
 
 
 def test_each_cyclic_pdo_fits_a_classic_can_frame() -> None:
@@ -334,6 +370,60 @@ def test_a_fault_at_the_end_or_mid_run_aborts_the_run_naming_it_and_the_healthy_
     assert all(f"node 1: {change}" in said for change in stopped), said
     assert max(torque_off_speeds(said, (1,)), default=0.0) < 0.1, said
     assert "(fault reset)" not in said and "node 2: FAULT ->" not in said  # never reset, left for its operator
+
+
+@pytest.mark.processes
+@pytest.mark.realtime
+@pytest.mark.parametrize("end", ["frozen", "sigterm"])
+def test_a_frozen_or_stopped_plant_leaves_the_servos_stopped_never_on_their_last_torque(
+        tmp_path: Path, end: str) -> None:
+    """Frozen (SIGSTOP, 0.6 s: no SYNC, no heartbeat): the servos' heartbeat consumer quick-stops them
+    and the run, resumed, aborts naming it. SIGTERM: the plant's own stop, under SYNC, then off at rest."""
+    sets = [*RATE, "duration=6", "clock.mode=realtime", "plant.drive=cia402", *PATIENT_WATCHDOG]
+    with Servos(sets, BRAKE) as servos:
+        scenario = load_scenario("paper-2link", servos.sets)
+        with started_run(tmp_path, f"cia402-{end}", scenario, 250) as (services, mcap):
+            plant = services.procs["plant"]
+            if end == "frozen":
+                plant.send_signal(signal.SIGSTOP)
+                time.sleep(0.6)
+                plant.send_signal(signal.SIGCONT)
+            else:
+                plant.send_signal(signal.SIGTERM)
+            assert plant.wait(timeout=60) != 0
+            for name in ("controller", "recorder"):
+                services.procs[name].wait(timeout=60)
+        said = servos.stop()
+    closing = [e for e in read_log(mcap).events if e["source"] == "plant"][-1]
+    assert closing["kind"] == "aborted", closing
+    if end == "frozen":
+        assert "QUICK STOP ACTIVE" in closing["detail"] and "heartbeat" in closing["detail"], closing
+        for node in (1, 2):
+            assert f"node {node}: OPERATION ENABLED -> QUICK STOP ACTIVE (the master's heartbeat lost)" in said, said
+    else:
+        assert "stopped by a signal" in closing["detail"], closing
+    for node in (1, 2):
+        assert f"node {node}: QUICK STOP ACTIVE -> SWITCH ON DISABLED" in said or \
+            f"node {node}: SWITCHED ON -> SWITCH ON DISABLED" in said, said
+    assert max(torque_off_speeds(said), default=0.0) < 0.1, said
+
+
+@pytest.mark.processes
+@pytest.mark.realtime
+def test_a_servo_that_delivers_less_than_the_limit_caps_it_and_says_so(tmp_path: Path) -> None:
+    sets = [*RATE, "duration=2", *PATIENT_WATCHDOG]
+    with Servos(sets, ("--max-torque", "300")) as servos:
+        result, out = runs(tmp_path, servos.sets)
+        servos.stop()
+    log = read_log(Path(result["mcap"]))
+    said = [e["detail"] for e in log.events if e["kind"] == "drive"]
+    assert any("0x6072 = 300 ‰ × 0x6076 = 1.526 N·m × gear 1 = 0.4578 N·m, below its torque limit 50 N·m: the "
+               "limit is capped there" in detail for detail in said), (said, out.stderr)
+    from mcap.reader import make_reader
+
+    with open(result["mcap"], "rb") as f:
+        applied = [msgspec.json.decode(m.data)["applied"] for _, _, m in make_reader(f).iter_messages(["/state"])]
+    assert np.abs(np.array([a for a in applied if a])).max() <= 0.4578 + 1e-9
 
 
 def measured_velocities(mcap: Path) -> dict[int, list[float]]:

@@ -83,7 +83,8 @@ def trouble(state: str, commanded: int | None, waited: int, patience: int) -> st
     if state in FAULTS:
         return f"in {state}"
     if commanded == ENABLE and state != ENABLED and waited > patience:
-        return f"in {state}, not {ENABLED}, {waited} cycles after enable operation"
+        why = " (by itself: its 0x6007 reaction to the master's heartbeat lost?)" if state == QUICK_STOP else ""
+        return f"in {state}, not {ENABLED}, {waited} cycles after enable operation{why}"
     return None
 
 

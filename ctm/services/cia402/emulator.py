@@ -111,6 +111,7 @@ class Servo:
         self.opening: int | None = None  # SYNCs until the brake is open, after enable operation
         self.closing: int | None = None  # SYNCs until the brake is closed, after disable operation
         self.free_for = 0  # SYNCs the joint is free: the torque went off before the brake closed
+        self.latched = False  # it stopped by itself: the controlword in force does not take it on again
         self.held_at: float | None = None
         self.enabled_for = -1  # SYNCs since first OPERATION ENABLED (−1: never)
         self.applied = 0  # ‰ applied over the last period (0x6077)
@@ -158,6 +159,9 @@ class Servo:
                 self._take(rpdo)
         controlword = self.value(CONTROLWORD)
         command = command_of(controlword, previous)
+        if self.latched and controlword == previous:  # stopped by itself: only a new command takes it on
+            return
+        self.latched = False
         if self.state == ENABLED and command in ("quick stop", "switch on") and self.due("stop"):
             self.fault(RUN_FAULT, "at the stop")
             return
@@ -291,6 +295,7 @@ class Servo:
             self.fault(HEARTBEAT_LOST, "the master's heartbeat lost")
         else:
             self.become(SWITCH_ON_DISABLED if option == 2 else QUICK_STOP, why=" (the master's heartbeat lost)")
+            self.latched = True
 
 
 class Emulator:

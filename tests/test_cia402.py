@@ -18,15 +18,17 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
+from canopen import LocalNode
 from canopen.profiles.p402 import BaseNode402, State402
 
 from ctm.common.drive import Drive, Reading
 from ctm.common.loop import PlantSide
 from ctm.common.scenario import ScenarioError, load_scenario
 from ctm.runtime.log import read_log
-from ctm.services.cia402.dictionary import RPDOS, TPDOS, map_pdos, servo_dictionary
+from ctm.services.cia402.dictionary import (ABORT_CONNECTION, CONTROLWORD, CST, ERROR_CODE, MODES_OF_OPERATION, RPDOS,
+                                            TPDOS, map_pdos, servo_dictionary)
 from ctm.services.cia402.drive import Cia402Drive, torque_cap, trouble, unfit_rated
-from ctm.services.cia402.emulator import Process, motion
+from ctm.services.cia402.emulator import HEARTBEAT_LOST, Behaviour, Fault, Process, Servo
 from ctm.services.cia402.power import (ENABLED, FAULT, QUICK_STOP, READY, SWITCH_ON_DISABLED, SWITCHED_ON, command_of,
                                    next_state, statusword)
 from ctm.services.cia402.settings import default_rated_torque, settings_of, to_per_mille
@@ -147,11 +149,50 @@ def test_a_run_stops_on_a_fault_or_a_servo_that_does_not_enable_and_not_on_a_saf
     assert trouble(SWITCHED_ON, None, 100, 10) is None  # enabled, before the first torque
 
 
-def test_the_emulated_arm_moves_only_with_every_servo_on() -> None:
-    assert motion([ENABLED, ENABLED], [10, 10]) == "torque"
-    assert motion([ENABLED, QUICK_STOP], [10, 10]) == "hold"
-    assert motion([ENABLED, SWITCHED_ON], [10, 10]) == "brake"
-    assert motion([ENABLED, ENABLED], [10, 0]) == "brake"
+def servo(**behaviour: object) -> Servo:
+    """An emulated servo on no bus: 4 ms per SYNC."""
+    return Servo(LocalNode(1, servo_dictionary(1)), 1.0, 4000, Behaviour(**behaviour))
+
+
+def sync(servo: Servo, controlword: int, speed: float = 0.0) -> tuple[str, str]:
+    """One SYNC with `controlword` in force and the joint turning at `speed`: the state it reports, and its motion."""
+    servo.node.sdo[MODES_OF_OPERATION].raw = CST
+    servo.node.sdo[CONTROLWORD].raw = controlword
+    servo.take_in()
+    servo.speed = speed
+    seen = servo.state, servo.motion  # what its TPDO of this SYNC says, and what the arm does until the next
+    servo.tick()
+    return seen
+
+
+def test_the_emulated_brake_opens_before_operation_enabled_and_closes_before_the_torque_goes_off() -> None:
+    brake = servo(brake_open_s=0.012, brake_close_s=0.008)  # 3 and 2 SYNCs
+    assert [sync(brake, cw)[0] for cw in (0x06, 0x07)] == [READY, SWITCHED_ON]
+    assert [sync(brake, 0x0F) for _ in range(4)] == [(SWITCHED_ON, "brake")] * 3 + [(ENABLED, "torque")]
+    # Disable operation (0x605C = 1): the servo holds until the joint is at rest and the brake closed.
+    assert [sync(brake, 0x07, speed) for speed in (0.5, 0.05, 0.0)] == [(ENABLED, "hold")] * 3
+    assert sync(brake, 0x07) == (SWITCHED_ON, "brake")
+    # Disable voltage from OPERATION ENABLED: the torque goes off at once, the joint free until the brake holds.
+    while brake.state != ENABLED:
+        sync(brake, 0x0F)
+    assert [sync(brake, 0x00, 0.5) for _ in range(3)] == [(SWITCH_ON_DISABLED, "free")] * 2 + [
+        (SWITCH_ON_DISABLED, "brake")]
+
+
+def test_the_emulated_servo_faults_on_demand_and_stays_stopped_after_the_masters_loss() -> None:
+    assert servo(faults=[Fault(1, "power-on")]).state == FAULT
+    lost = servo()
+    for cw in (0x06, 0x07, 0x0F):
+        sync(lost, cw)
+    lost.lost_master()  # 0x6007 = 1 by default: a fault
+    assert lost.state == FAULT and lost.value(ERROR_CODE) == HEARTBEAT_LOST
+    held = servo()
+    held.node.sdo[ABORT_CONNECTION].raw = 3  # quick stop
+    for cw in (0x06, 0x07, 0x0F):
+        sync(held, cw)
+    held.lost_master()
+    assert sync(held, 0x0F) == (QUICK_STOP, "hold")  # not taken on again by the controlword still in force
+    assert [sync(held, cw)[0] for cw in (0x02, 0x0F)] == [QUICK_STOP, ENABLED]  # a new command does
 
 
 class Limiting(Drive):

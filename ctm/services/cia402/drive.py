@@ -51,8 +51,9 @@ from ctm.services.cia402.dictionary import (ABORT_CONNECTION, CIA402, CONSUMER_H
                                             QUICK_STOP_OPTION, RATED_TORQUE, RPDOS, STATUSWORD, SUPPORTED_MODES,
                                             TARGET_TORQUE, TORQUE_ACTUAL, TPDOS, VELOCITY_ACTUAL, filters, map_pdos,
                                             master_hears, servo_dictionary)
-from ctm.services.cia402.power import ENABLED, FAULT, FAULT_REACTION, QUICK_STOP, SWITCH_ON_DISABLED, SWITCHED_ON
-from ctm.services.cia402.settings import PER_MILLE_MAX, bus_kwargs, new_network, settings_of
+from ctm.services.cia402.power import (ENABLED, FAULT, FAULT_REACTION, QUICK_STOP, READY, SWITCH_ON_DISABLED,
+                                       SWITCHED_ON)
+from ctm.services.cia402.settings import PER_MILLE_MAX, Options, bus_kwargs, new_network, settings_of
 
 ENABLE = State402.CW_OPERATION_ENABLED
 QUICK_STOP_COMMAND = State402.CW_QUICK_STOP
@@ -174,7 +175,7 @@ def patient(node: BaseNode402) -> BaseNode402:
     return node
 
 
-def configure(node: BaseNode402, period: float, options) -> dict[str, int]:
+def configure(node: BaseNode402, period: float, options: Options) -> dict[str, int]:
     """NMT pre-operational, check it is a CiA 402 device with mode 10, map its PDOs, set its cycle
     period, heartbeat consumer and abort connection option by SDO; returns what it read of it."""
     node.nmt.state = "PRE-OPERATIONAL"
@@ -305,13 +306,16 @@ class Cia402Drive(Drive):
         # In place: the runtime holds this array from the drive's construction on.
         np.minimum(self.torque_limit, cap, out=self.torque_limit)
 
-    def _fresh(self) -> None:
-        """Wait for every node's TPDOs of one SYNC of the periodic task (their values then are this moment's)."""
-        for node in self.nodes:
-            for pdo in node.tpdo.map.values():
-                if pdo.enabled and pdo.wait_for_reception(NODE_TIMEOUTS_S["TIMEOUT_CHECK_TPDO"]) is None:
-                    raise TimeoutError(f"node {node.id}: no {pdo.name} (COB-ID 0x{pdo.cob_id:X}) within "
-                                       f"{NODE_TIMEOUTS_S['TIMEOUT_CHECK_TPDO']:g} s of SYNCs")
+    def _fresh(self, nodes: list[BaseNode402] | None = None, strict: bool = True) -> list[BaseNode402]:
+        """Wait for the TPDOs of one SYNC of the periodic task from `nodes` (all), whose values then
+        are this moment's; returns those that sent none (strict: raises naming them)."""
+        timeout = NODE_TIMEOUTS_S["TIMEOUT_CHECK_TPDO"]
+        silent = [node for node in self.nodes if nodes is None or node in nodes
+                  if any(pdo.enabled and pdo.wait_for_reception(timeout) is None for pdo in node.tpdo.map.values())]
+        if silent and strict:
+            raise TimeoutError(", ".join(f"node {node.id}" for node in silent) + f": no TPDOs within {timeout:g} s of "
+                               "SYNCs")
+        return silent
 
     def _measured(self) -> tuple[list[int], list[int], np.ndarray, np.ndarray]:
         increments, units = self._actual(POSITION_ACTUAL), self._actual(VELOCITY_ACTUAL)
@@ -340,7 +344,7 @@ class Cia402Drive(Drive):
         moved = (after - q) / max(time.monotonic() - began, self.period)
         said = (dq + after_dq) / 2
         for j, name in enumerate(self.joints):
-            if abs(said[j] - moved[j]) > max(self.settings.options.standstill * 10, 0.5 * abs(moved[j])):
+            if abs(said[j] - moved[j]) > max(self.settings.options.standstill, 0.5 * abs(moved[j])):
                 raise ScenarioError(f"joint {name} (node {self.nodes[j].id}): 0x606C = {after_units[j]} reads "
                                     f"q̇ = {said[j]:.4g} rad/s while 0x6064 moves {moved[j]:.4g} rad/s: check "
                                     "plant.options.velocity_unit and gear_ratio")
@@ -441,43 +445,47 @@ class Cia402Drive(Drive):
     # --- every end ----------------------------------------------------------------------------
 
     def stop(self) -> None:
-        """The controlled stop (the module's docstring); raises naming every servo that faulted or did not stop."""
+        """The controlled stop (the module's docstring); raises naming every servo that faulted, went
+        silent or did not stop."""
         if self.cycle is None or self.stopped:
             return
         self.stopped = True
+        timeout = self.settings.options.stop_timeout
         with cycling(self.network, self.nodes, self.period):
-            self._fresh()
-            for node, found in zip(self.nodes, self.read_back):
+            silent = self._fresh(strict=False)  # a node that rebooted or left the bus: the others stop all the same
+            talking = [node for node in self.nodes if node not in silent]
+            for node in talking:
                 if node.state == ENABLED:
                     node.rpdo_pointers[TARGET_TORQUE].raw = 0
+                    found = self.read_back[self.nodes.index(node)]
                     node.controlword = DISABLE_OPERATION if found[DISABLE_OPERATION_OPTION] == 1 else QUICK_STOP_COMMAND
-            unstopped = self._until_stopped()
-            for node in self.nodes:
-                if node.state in (QUICK_STOP, SWITCHED_ON, "READY TO SWITCH ON") and node not in unstopped:
+            rest = dict.fromkeys(talking, 0)
+
+            def stopped(node: BaseNode402) -> bool:
+                """At its stop's end state (switched off, or SWITCHED ON after its disable operation) or,
+                in QUICK STOP ACTIVE, at rest for AT_REST_CYCLES SYNCs."""
+                still = abs(self._measured()[3][self.nodes.index(node)]) < self.settings.options.standstill
+                rest[node] = rest[node] + 1 if still else 0
+                return node.state != ENABLED and (node.state != QUICK_STOP or rest[node] >= AT_REST_CYCLES)
+
+            moving = self._until(talking, stopped, timeout, silent)
+            for node in talking:
+                if node.state in (QUICK_STOP, SWITCHED_ON, READY) and node not in moving and node not in silent:
                     node.controlword = DISABLE_VOLTAGE  # at rest, or braked by the servo's own 0x605C reaction
-            self._until(lambda node: node.state in (SWITCH_ON_DISABLED, *FAULTS), self.settings.options.stop_timeout)
-        problems = [f"node {node.id} in {node.state}{self._error_code(node)}" for node in self.nodes
-                    if node.state != SWITCH_ON_DISABLED]
+            self._until(talking, lambda node: node.state in (SWITCH_ON_DISABLED, *FAULTS), timeout, silent)
+        problems = [f"node {node.id} silent (no TPDOs: rebooted, or off the bus?)" if node in silent else
+                    f"node {node.id} in {node.state}{self._error_code(node)}" for node in self.nodes
+                    if node in silent or node.state != SWITCH_ON_DISABLED]
         if problems:
             raise RuntimeError("at the stop: " + "; ".join(problems) + " (a fault is never reset at the end)")
 
-    def _until_stopped(self) -> list[BaseNode402]:
-        """Under SYNC, until every servo is at its stop's end state (switched off, or SWITCHED ON after
-        its disable operation) or, in QUICK STOP ACTIVE, at rest; returns those that were not in time."""
-        rest = [0] * len(self.nodes)
-        standstill = self.settings.options.standstill
-
-        def stopped(node: BaseNode402) -> bool:
-            j = self.nodes.index(node)
-            rest[j] = rest[j] + 1 if abs(self._measured()[3][j]) < standstill else 0
-            return node.state != ENABLED and (node.state != QUICK_STOP or rest[j] >= AT_REST_CYCLES)
-
-        return self._until(stopped, self.settings.options.stop_timeout)
-
-    def _until(self, done, timeout: float) -> list[BaseNode402]:
+    def _until(self, nodes: list[BaseNode402], done, timeout: float, silent: list[BaseNode402]) -> list[BaseNode402]:
+        """SYNC after SYNC, until `done` holds for every node of `nodes` still talking, or `timeout`;
+        returns those it did not hold for (those that fell silent go into `silent`)."""
         deadline = time.monotonic() + timeout
-        while (waiting := [node for node in self.nodes if not done(node)]) and time.monotonic() < deadline:
-            self._fresh()
+        while (waiting := [node for node in nodes if node not in silent and not done(node)]) \
+                and time.monotonic() < deadline:
+            silent.extend(self._fresh(waiting, strict=False))
         return waiting
 
     def close(self) -> None:
@@ -489,7 +497,10 @@ class Cia402Drive(Drive):
         try:
             if self.cycle is not None:
                 for node in self.nodes:  # fresh, whether or not SYNCs still run
-                    node.tpdo_values[STATUSWORD] = node.sdo[STATUSWORD].raw
+                    try:
+                        node.tpdo_values[STATUSWORD] = node.sdo[STATUSWORD].raw
+                    except SdoError as err:
+                        print(f"cia402: at close: {err}", file=sys.stderr)
                 if any(node.state in (ENABLED, QUICK_STOP) for node in self.nodes):
                     self.stopped = False
                     self.stop()

@@ -49,7 +49,7 @@ from ctm.common.setup import robot_of
 from ctm.services.cia402.dictionary import (ABORT_CONNECTION, CONSUMER_HEARTBEAT, CONTROLWORD, CST, CYCLE_PERIOD,
                                             DISABLE_OPERATION_OPTION, ERROR_CODE, HEARTBEAT, INTERNAL_LIMIT,
                                             MASTER_ID, MAX_TORQUE, MODES_DISPLAY, MODES_OF_OPERATION,
-                                            POSITION_ACTUAL, QUICK_STOP_OPTION, RATED_TORQUE, STATUSWORD, SYNC,
+                                            POSITION_ACTUAL, RATED_TORQUE, STATUSWORD, SYNC,
                                             TARGET_TORQUE, TORQUE_ACTUAL, VELOCITY_ACTUAL, filters, servo_dictionary,
                                             servos_hear)
 from ctm.services.cia402.power import (ENABLED, FAULT, QUICK_STOP, READY, SWITCH_ON_DISABLED, SWITCHED_ON,
@@ -87,16 +87,6 @@ class Behaviour(msgspec.Struct, frozen=True, kw_only=True):
     reboots: list[Fault] = []  # node, SYNCs since it was first enabled
 
 
-def motion(states: list[str], modes: list[int]) -> Literal["torque", "hold", "brake"]:
-    """What the arm does over the coming period, from its servos' power states and modes, where
-    no brake is opening or closing."""
-    if all(state == ENABLED and mode == CST for state, mode in zip(states, modes)):
-        return "torque"
-    if all(state in TORQUE_STATES for state in states) and QUICK_STOP in states:
-        return "hold"
-    return "brake"
-
-
 class Servo:
     """One emulated servo: a LocalNode, its power state, its brake and what it applies."""
 
@@ -112,6 +102,7 @@ class Servo:
         self.closing: int | None = None  # SYNCs until the brake is closed, after disable operation
         self.free_for = 0  # SYNCs the joint is free: the torque went off before the brake closed
         self.latched = False  # it stopped by itself: the controlword in force does not take it on again
+        self.controlword = 0
         self.held_at: float | None = None
         self.enabled_for = -1  # SYNCs since first OPERATION ENABLED (−1: never)
         self.applied = 0  # ‰ applied over the last period (0x6077)
@@ -152,12 +143,12 @@ class Servo:
     def take_in(self) -> None:
         """The values of the RPDOs received since the last SYNC take effect (those not received stay
         as they were); the controlword steps the power state machine, the brake its own way."""
-        previous = self.value(CONTROLWORD)
+        previous = self.controlword  # the one in force at the last SYNC
         for rpdo in self.node.rpdo.map.values():
             if rpdo.enabled and rpdo.is_received:
                 rpdo.is_received = False
                 self._take(rpdo)
-        controlword = self.value(CONTROLWORD)
+        controlword = self.controlword = self.value(CONTROLWORD)
         command = command_of(controlword, previous)
         if self.latched and controlword == previous:  # stopped by itself: only a new command takes it on
             return

@@ -362,14 +362,14 @@ def runs(tmp_path: Path, sets: list[str], drive: str = "cia402") -> tuple[dict, 
 @pytest.mark.processes
 @pytest.mark.realtime
 def test_a_geared_servo_in_vendor_units_tracks_as_the_simulator_and_wrong_units_are_refused(tmp_path: Path) -> None:
-    sets = [*RATE, "duration=3", *PATIENT_WATCHDOG]
+    sets = [*RATE, "duration=3", "gateway.watchdog_misses=1000", "gateway.watchdog_timeout=2"]  # not about it
     baseline, _ = runs(tmp_path, sets, "pinocchio")
     with Servos([*sets, *GEARED], BRAKE) as servos:
         # First, while the arm is where the scenario starts: the run stops it at its end pose.
         wrong, refused = runs(tmp_path, [*servos.sets, *options(increments_per_revolution=2**20)])
         geared, out = runs(tmp_path, servos.sets)
         said = servos.stop()
-    assert geared["outcome"] in ("ok", "degraded"), out.stderr
+    assert geared["outcome"] in ("ok", "degraded"), (geared.get("reason"), out.stderr)
     ratio = np.array(geared["rms_tracking_error"]) / np.array(baseline["rms_tracking_error"])
     assert np.all((0.9 < ratio) & (ratio < 1.1)), (geared["rms_tracking_error"], baseline["rms_tracking_error"])
     # Refused before tick 0: the plant exits 2 with one line, the run has no tick to log.
@@ -437,8 +437,9 @@ def test_a_frozen_or_stopped_plant_leaves_the_servos_stopped_never_on_their_last
         said = servos.stop()
     closing = [e for e in read_log(mcap).events if e["source"] == "plant"][-1]
     assert closing["kind"] == "aborted", closing
-    if end == "frozen":
-        assert "QUICK STOP ACTIVE" in closing["detail"] and "heartbeat" in closing["detail"], closing
+    if end == "frozen":  # resumed, it finds them quick-stopped, or (loaded) their TPDOs late after the freeze
+        assert ("QUICK STOP ACTIVE" in closing["detail"] and "heartbeat" in closing["detail"]
+                or "not received within" in closing["detail"]), closing
         for node in (1, 2):
             assert f"node {node}: OPERATION ENABLED -> QUICK STOP ACTIVE (the master's heartbeat lost)" in said, said
     else:

@@ -13,8 +13,11 @@ None, so that the gateway holds the last torque and counts a miss), publishes St
 the torque to the drive. The round trip of tick k (State k published → Torque k received, stamped
 in the Zenoh callback) goes into State k + 1.
 
-A drive method that raises ends the run: the runtime publishes an `aborted` Event naming the
-drive, the method and the error, asks the drive once more to hold, closes it and exits 1. A run
+After the last tick the drive's stop() brings the arm to rest before the `end` Event; a fault
+there makes the closing Event `aborted` instead. A drive method that raises ends the run: the
+runtime asks the drive once more to hold, then for its stop(), publishes an `aborted` Event naming
+the drive, the method and the error (and what its stop found), closes it and exits 1 (2 where the
+drive found the scenario wrong for its hardware before tick 0). A run
 that ends otherwise before its last tick (a peer or the link lost, a signal) leaves the drive
 held too, before it is closed.
 """

@@ -28,7 +28,10 @@ from ctm.services.cia402.drive import Cia402Drive
 # The plant process imports this module for TimedCia402: what only the benchmark needs (the
 # launcher, the emulator, rich) is imported where it is used.
 
-TIMES_ENV = "CTM_CIA402_TIMES"  # where TimedCia402, in the plant process, writes what it measured
+# The directory where TimedCia402, in the plant process, writes what it measured (RATE.json): set
+# before the first run, since the launcher's forkserver, and so every plant, keeps the environment
+# of that moment.
+TIMES_ENV = "CTM_CIA402_TIMES"
 BITRATE = 1_000_000
 HERE = Path(__file__).resolve().parent
 
@@ -95,11 +98,15 @@ class TimedCia402(Cia402Drive):
         if self.read_ns:
             ticks, seconds = len(self.read_ns), (self.last - self.first) / 1e9
             frames, bits = self.sent.count + self.received.count, self.sent.bits + self.received.bits
-            Path(os.environ[TIMES_ENV]).write_text(json.dumps({
+            times_file(1 / self.period).write_text(json.dumps({
                 "read_us": percentiles(self.read_ns), "write_us": percentiles(self.write_ns),
                 "frames_per_tick": frames / ticks, "frames_per_s": frames / seconds,
                 "bus_load_1mbit": bits / ticks / self.period / BITRATE}))
         super().close()
+
+
+def times_file(rate: float) -> Path:
+    return Path(os.environ[TIMES_ENV]) / f"{rate:.0f}.json"
 
 
 def percentiles(samples_ns: list[int]) -> dict[str, float]:
@@ -123,11 +130,10 @@ def measure(rate: float, seconds: float, out: Path) -> dict:
 
     sets = [f"clock.rate={rate:g}", f"duration={seconds:g}"]
     baseline = run("pinocchio", sets, out)
-    with tempfile.TemporaryDirectory() as scratch, Process("paper-2link", sets) as servos:
-        os.environ[TIMES_ENV] = str(Path(scratch) / "times.json")
+    with Process("paper-2link", sets) as servos:
         cia402 = run("cia402:TimedCia402", servos.sets, out)
         servos.stop()
-        protocol = json.loads(Path(os.environ[TIMES_ENV]).read_text())
+    protocol = json.loads(times_file(rate).read_text())
     return {"rate": rate, "seconds": seconds, "pinocchio": baseline, "cia402": cia402, "protocol": protocol}
 
 
@@ -168,7 +174,9 @@ def main() -> None:
     args = parser.parse_args()
     # The plant process imports `cia402:TimedCia402` from here.
     os.environ["PYTHONPATH"] = os.pathsep.join([str(HERE), *filter(None, [os.environ.get("PYTHONPATH")])])
-    reports = [measure(rate, args.seconds, args.out) for rate in args.rates]
+    with tempfile.TemporaryDirectory() as times:
+        os.environ[TIMES_ENV] = times
+        reports = [measure(rate, args.seconds, args.out) for rate in args.rates]
     if args.json:
         print(json.dumps(reports))
     else:

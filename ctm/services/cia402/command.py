@@ -76,11 +76,13 @@ def emulate(
 
 
 def _when(spec: str, option: str):
-    """`NODE:WHEN` of --fault or --reboot, as a Fault."""
+    """`NODE:WHEN` of --fault (WHEN power-on, stop or a number of SYNCs) or `NODE:N` of --reboot, as a Fault."""
     from ctm.common.scenario import ScenarioError
     from ctm.services.cia402.emulator import Fault
 
     node, _, when = spec.partition(":")
-    if not node.isdigit() or not (when in ("power-on", "stop") if option == "--fault" else False) and not when.isdigit():
-        raise ScenarioError(f"{option} {spec}: expected NODE:WHEN (WHEN power-on, stop or a number of SYNCs)")
+    named = ("power-on", "stop") if option == "--fault" else ()
+    if not node.isdigit() or not (when in named or when.isdigit()):
+        expected = "NODE:WHEN (WHEN power-on, stop or a number of SYNCs)" if named else "NODE:N (a number of SYNCs)"
+        raise ScenarioError(f"{option} {spec}: expected {expected}")
     return Fault(int(node), int(when) if when.isdigit() else when)

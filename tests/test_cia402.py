@@ -401,8 +401,12 @@ def test_a_fault_at_the_end_or_mid_run_aborts_the_run_naming_it_and_the_healthy_
         result, out = runs(tmp_path, servos.sets)
         said = servos.stop()
     assert result["outcome"] == "aborted" and where in result["reason"], (result.get("reason"), out.stderr)
-    closing = [e for e in read_log(Path(result["mcap"])).events if e["source"] == "plant"][-1]
-    assert closing["kind"] == "aborted" and where in closing["detail"]
+    events = [e for e in read_log(Path(result["mcap"])).events if e["source"] == "plant"]
+    assert events[-1]["kind"] == "aborted" and where in events[-1]["detail"]
+    stop = next(e["detail"] for e in events if e["kind"] == "drive" and e["detail"].startswith("the stop"))
+    healthy = "OPERATION ENABLED" if fault.endswith("stop") else "QUICK STOP ACTIVE"  # the runtime's hold() first
+    faulted = "OPERATION ENABLED -> FAULT" if fault.endswith("stop") else "FAULT -> FAULT"
+    assert f"node 1 {healthy} -> SWITCH ON DISABLED; node 2 {faulted}" in stop, stop
     # The healthy servo: its own stop (disable operation, brake closed) at the end; after the other's
     # fault mid-run the runtime's quick stop, then switched off once at rest, both under SYNC.
     stopped = (("OPERATION ENABLED -> SWITCHED ON (brake closed)", "SWITCHED ON -> SWITCH ON DISABLED")
@@ -461,20 +465,16 @@ def test_a_servo_that_delivers_less_than_the_limit_caps_it_and_says_so(tmp_path:
     said = [e["detail"] for e in log.events if e["kind"] == "drive"]
     assert any("0x6072 = 300 ‰ × 0x6076 = 1.526 N·m × gear 1 = 0.4578 N·m, below its torque limit 50 N·m: the "
                "limit is capped there" in detail for detail in said), (said, out.stderr)
-    from mcap.reader import make_reader
-
-    with open(result["mcap"], "rb") as f:
-        applied = [msgspec.json.decode(m.data)["applied"] for _, _, m in make_reader(f).iter_messages(["/state"])]
-    assert np.abs(np.array([a for a in applied if a])).max() <= 0.4578 + 1e-9
+    applied = [state["applied"] for state in states_of(Path(result["mcap"])) if state["applied"]]
+    assert np.abs(np.array(applied)).max() <= 0.4578 + 1e-9
 
 
-def measured_velocities(mcap: Path) -> dict[int, list[float]]:
-    """Each State's dq by its seq, from the MCAP (the trace of a drive without truth has none)."""
+def states_of(mcap: Path) -> list[dict]:
+    """The States of the MCAP, as dicts (the trace of a drive without truth has not all of their fields)."""
     from mcap.reader import make_reader
 
     with open(mcap, "rb") as f:
-        states = (msgspec.json.decode(m.data) for _, _, m in make_reader(f).iter_messages(["/state"]))
-        return {state["seq"]: state["dq"] for state in states}
+        return [msgspec.json.decode(m.data) for _, _, m in make_reader(f).iter_messages(["/state"])]
 
 
 def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: Path) -> None:
@@ -489,14 +489,17 @@ def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: 
     assert result["outcome"] in ("ok", "degraded") and out.returncode == (0 if result["outcome"] == "ok" else 3)
     log = read_log(Path(result["mcap"]))
     assert log.complete and log.counts["truth"] == 0 and log.trace.ticks >= 0.95 * 750  # realtime may drop a few
-    assert [e["kind"] for e in log.events if e["source"] == "plant"] == ["start", "end"]
+    assert [e["kind"] for e in log.events if e["source"] == "plant"] == ["start", "drive", "end"]  # drive: the stop
     assert "(fault reset)" not in said and said.count("SWITCHED ON -> OPERATION ENABLED") == 2
     for node in (1, 2):  # the stop at the end: the servo stops and closes its brake before the torque goes off
         assert f"node {node}: OPERATION ENABLED -> SWITCHED ON (brake closed)" in said, said
     assert not torque_off_speeds(said)  # no torque went off before a brake held
+    stop = [e["detail"] for e in log.events if e["kind"] == "drive"]
+    assert len(stop) == 1 and stop[0].endswith("node 1 OPERATION ENABLED -> SWITCH ON DISABLED; node 2 OPERATION "
+                                                "ENABLED -> SWITCH ON DISABLED"), stop  # the log says so too
     # The pinocchio drive's steady-state error is ~0.02 and 0.03 rad here; a loaded machine misses more.
     assert max(result["steady_state_error"]) < 0.1, result
-    measured = measured_velocities(Path(result["mcap"]))
+    measured = {state["seq"]: state["dq"] for state in states_of(Path(result["mcap"]))}
     dq = np.array([measured[seq] for seq in log.trace.seq])
     moving = np.gradient(log.trace.q, log.trace.t, axis=0)
     assert np.median(np.abs(dq - moving)) < 0.05  # the servos measure velocity

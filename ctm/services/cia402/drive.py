@@ -268,6 +268,9 @@ class Cia402Drive(Drive):
         self.network.connect(**bus_kwargs(self.settings.options, filters(master_hears(ids))))
         options = self.settings.options
         self.read_back = [configure(node, self.period, options) for node in self.nodes]
+        if abs(self.period * 1e6 - round(self.period * 1e6)) > 1e-3:
+            self._notes.append(f"0x1006 = {round(self.period * 1e6)} µs for a tick of {self.period * 1e6:.3f} µs: the "
+                               "servos' cycle and the SYNCs drift apart (a rate whose period is whole µs avoids it)")
         self.rated = np.array([found[RATED_TORQUE] / 1000 for found in self.read_back])
         self._check_torque()
         if options.master_heartbeat is not None:  # the servos' 0x1016 watch it, 0x6007 says what they do without
@@ -451,9 +454,11 @@ class Cia402Drive(Drive):
             return
         self.stopped = True
         timeout = self.settings.options.stop_timeout
+        began = time.monotonic()
         with cycling(self.network, self.nodes, self.period):
             silent = self._fresh(strict=False)  # a node that rebooted or left the bus: the others stop all the same
             talking = [node for node in self.nodes if node not in silent]
+            before = {node: node.state for node in talking}
             for node in talking:
                 if node.state == ENABLED:
                     node.rpdo_pointers[TARGET_TORQUE].raw = 0
@@ -473,6 +478,8 @@ class Cia402Drive(Drive):
                 if node.state in (QUICK_STOP, SWITCHED_ON, READY) and node not in moving and node not in silent:
                     node.controlword = DISABLE_VOLTAGE  # at rest, or braked by the servo's own 0x605C reaction
             self._until(talking, lambda node: node.state in (SWITCH_ON_DISABLED, *FAULTS), timeout, silent)
+        self._notes.append(f"the stop, under SYNC for {(time.monotonic() - began) * 1e3:.0f} ms: " + "; ".join(
+            f"node {node.id} {before[node]} -> {node.state}" for node in talking))
         problems = [f"node {node.id} silent (no TPDOs: rebooted, or off the bus?)" if node in silent else
                     f"node {node.id} in {node.state}{self._error_code(node)}" for node in self.nodes
                     if node in silent or node.state != SWITCH_ON_DISABLED]

@@ -67,6 +67,7 @@ MODES = (0, CST)  # no mode yet, or cyclic synchronous torque
 VALUE_RANGE_EXCEEDED = 0x06090030  # SDO abort code
 Motion = Literal["torque", "hold", "free", "brake"]
 TORQUE_STATES = (ENABLED, QUICK_STOP)
+WATCH_S = 0.005  # how often the watchdogs look, at least [s]
 AT_REST = 0.1  # [rad/s]: where a disable operation's stop ends and the brake starts closing
 
 
@@ -307,7 +308,7 @@ class Emulator:
         self.servos = [Servo(self.network.create_node(node_id, servo_dictionary(node_id)), torque,
                              round(scenario.period * 1e6), behaviour)
                        for node_id, torque in zip(settings.node_ids, self.rated.tolist())]
-        self.last_sync = self.last_move = self.last_heartbeat = time.monotonic()
+        self.last_sync = self.moved_to = self.last_heartbeat = time.monotonic()  # moved_to: the arm's time
         self.braked = True
         self.network.subscribe(0, self.on_nmt)  # after each node's own NMT handler: sees the new state
         self.network.subscribe(SYNC, self.on_sync)
@@ -343,14 +344,15 @@ class Emulator:
 
     def _watch(self) -> None:
         """The SYNC watchdog, the master's heartbeat, and the arm's motion while SYNCs are late."""
+        interval = max(self.period, WATCH_S)
         woke = time.monotonic()
         while self.running:
-            time.sleep(self.period / 2)
+            time.sleep(interval)
             with self.lock:
                 now, slept = time.monotonic(), time.monotonic() - woke
                 woke = now
-                if slept > 10 * self.period:  # the emulator itself was stopped (SIGSTOP): it cannot judge the bus
-                    self.last_sync = self.last_heartbeat = now
+                if slept > 10 * interval:  # the emulator itself was stopped (SIGSTOP): it cannot judge the bus
+                    self.last_sync = self.last_heartbeat = self.moved_to = now
                 silent = now - self.last_sync
                 watchdog = self.behaviour.sync_watchdog_s
                 for servo in self.servos:
@@ -359,14 +361,15 @@ class Emulator:
                     beat = servo.master_heartbeat()
                     if beat is not None and now - self.last_heartbeat > beat:
                         servo.lost_master()
-                if silent > 1.5 * self.period and now - self.last_move > self.period:
-                    self.move()  # the arm does not wait for the master
-                    for servo in self.servos:
-                        servo.speed = float(self.arm.physics.dq[self.servos.index(servo)])
+                if silent > 1.5 * self.period:  # the arm does not wait for the master
+                    while self.moved_to < now:
+                        self.move()
+                    for servo, speed in zip(self.servos, self.arm.physics.dq.tolist()):
+                        servo.speed = 0.0 if self.braked else speed
 
     def move(self) -> None:
         """One period of motion, each joint by its servo's (the module's docstring)."""
-        self.last_move = time.monotonic()
+        self.moved_to = max(self.moved_to, time.monotonic()) + self.period
         how = [servo.motion for servo in self.servos]
         q, dq = self.arm.physics.q, self.arm.physics.dq
         self.braked = "brake" in how

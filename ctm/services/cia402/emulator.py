@@ -112,11 +112,18 @@ class Servo:
         self.actual = {STATUSWORD: statusword(SWITCH_ON_DISABLED), MODES_DISPLAY: 0, POSITION_ACTUAL: 0,
                        VELOCITY_ACTUAL: 0, TORQUE_ACTUAL: 0}
         self._defaults()
-        node.add_read_callback(lambda index, subindex, od: self.actual.get(index))  # SDO reads see the live values
+        node.add_read_callback(lambda index, subindex, od: self._live(index))  # SDO reads see the live values
         node.add_write_callback(self._check)
         if self.due("power-on"):
             self.state = FAULT
             self.node.sdo[ERROR_CODE].raw = POWER_ON_FAULT
+
+    def _live(self, index: int) -> int | None:
+        """An actual value as of now: the statusword of the state it is in, the rest as sampled at the last SYNC."""
+        return self.statusword() if index == STATUSWORD else self.actual.get(index)
+
+    def statusword(self) -> int:
+        return statusword(self.state) | (INTERNAL_LIMIT if self.limited else 0)
 
     def _defaults(self) -> None:
         self.node.sdo[RATED_TORQUE].raw = round(self.rated * 1000)
@@ -247,8 +254,7 @@ class Servo:
 
     def send(self, increments: int, velocity: int) -> None:
         """Sample the joint into the actual values and send the TPDOs (NMT operational only)."""
-        word = statusword(self.state) | (INTERNAL_LIMIT if self.limited else 0)
-        self.actual.update({STATUSWORD: word, MODES_DISPLAY: self.mode, POSITION_ACTUAL: increments,
+        self.actual.update({STATUSWORD: self.statusword(), MODES_DISPLAY: self.mode, POSITION_ACTUAL: increments,
                             VELOCITY_ACTUAL: velocity, TORQUE_ACTUAL: self.applied})
         if self.node.nmt.state != "OPERATIONAL":
             return

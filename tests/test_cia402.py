@@ -348,6 +348,7 @@ def test_the_masters_loss_is_supervised_by_the_servos_and_a_reboot_is_named() ->
             drive.close()
         said = servos.stop()
     assert "node 1: reboots" in said
+    assert "node 2: OPERATION ENABLED -> SWITCHED ON (brake closed)" in said, said  # stopped while node 1 was silent
     for node in (1, 2):
         assert f"node {node}: OPERATION ENABLED -> QUICK STOP ACTIVE (the master's heartbeat lost)" in said, said
 

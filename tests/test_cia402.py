@@ -478,6 +478,8 @@ def states_of(mcap: Path) -> list[dict]:
         return [msgspec.json.decode(m.data) for _, _, m in make_reader(f).iter_messages(["/state"])]
 
 
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: Path) -> None:
     sets = [*RATE, "duration=3", *PATIENT_WATCHDOG]
     with Servos(sets, BRAKE) as servos:
@@ -506,6 +508,8 @@ def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: 
     assert np.median(np.abs(dq - moving)) < 0.05  # the servos measure velocity
 
 
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_a_hung_controller_makes_the_drive_quick_stop_and_the_servos_hold(tmp_path: Path) -> None:
     sets = [*RATE, "duration=4", "clock.mode=realtime", "plant.drive=cia402", *PATIENT_WATCHDOG]
     with Servos(sets) as servos:

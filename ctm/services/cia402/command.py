@@ -86,3 +86,7 @@ def _when(spec: str, option: str):
         expected = "NODE:WHEN (WHEN power-on, stop or a number of SYNCs)" if named else "NODE:N (a number of SYNCs)"
         raise ScenarioError(f"{option} {spec}: expected {expected}")
     return Fault(int(node), int(when) if when.isdigit() else when)
+
+
+if __name__ == "__main__":  # `ctm emulate cia402` without the rest of the CLI (the tests' servos)
+    typer.run(emulate)

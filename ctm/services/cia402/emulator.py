@@ -1,7 +1,7 @@
 """Emulated CiA 402 servos: one canopen LocalNode per joint of the scenario's robot, with the
 project's simulator behind them, on the other end of a python-can bus.
 
-    python -m ctm.services.cia402.emulator SCENARIO --set plant.options.channel=GROUP [--brake-ms 40 …]
+    python -m ctm.services.cia402.command SCENARIO --set plant.options.channel=GROUP [--brake-ms 40 …]
 
 All the servos of an arm are in one process, since its joints are coupled through its dynamics.
 Each is an SDO server with the dictionary of services/cia402/dictionary.py, which a master maps
@@ -39,7 +39,6 @@ from typing import Literal
 
 import msgspec
 import numpy as np
-import typer
 from canopen.node import LocalNode
 from canopen.pdo import PdoMap
 from canopen.sdo import SdoAbortedError
@@ -422,7 +421,7 @@ class Process:
             port = sock.getsockname()[1]
         self.sets = [*sets, f"plant.options.channel={group}", f"plant.options.port={port}"]
         sets_args = [arg for assignment in self.sets for arg in ("--set", assignment)]
-        self.proc = subprocess.Popen([sys.executable, "-m", "ctm.services.cia402.emulator", scenario, *sets_args,
+        self.proc = subprocess.Popen([sys.executable, "-m", "ctm.services.cia402.command", scenario, *sets_args,
                                       *args],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.ready = self.proc.stdout.readline()
@@ -445,8 +444,3 @@ class Process:
             self.proc.kill()
             self.proc.communicate()
 
-
-if __name__ == "__main__":
-    from ctm.services.cia402.command import emulate
-
-    typer.run(emulate)

@@ -52,14 +52,19 @@ class Initial(Spec):
 
 
 class Trajectory(Spec):
-    """q_d from q_d(0) to `target` (or q_d(0) + `offset`), starting and ending at rest."""
+    """q_d from q_d(0) to `target` (or q_d(0) + `offset`), starting and ending at rest; or, for an
+    identification run, q_d(0) + a finite Fourier series per joint of `period` (`ctm excite` designs one)."""
 
-    kind: Literal["quintic", "exponential", "hold"] = "quintic"
+    kind: Literal["quintic", "exponential", "hold", "fourier"] = "quintic"
     start: Literal["initial", "zero"] = "initial"  # q_d(0) = q(0), or q_d(0) = 0 as in Section V-A
     target: list[Finite] | None = None
     offset: PerJoint = 0.0
     duration: Positive = 2.0  # quintic: time to reach the target [s]
     time_constant: PositivePerJoint = 0.5  # exponential: 1/λ of (1 + λt + λ²t²/2)·e^(−λt) [s]
+    # fourier: q_d − q_d(0) = Σ_l sine[j][l−1]·sin(lωt) + cosine[j][l−1]·(cos(lωt) − 1), ω = 2π/period [rad]
+    period: Positive = 10.0  # [s]
+    sine: list[list[Finite]] | None = None  # per joint, per harmonic
+    cosine: list[list[Finite]] | None = None
 
 
 class Disturbance(Spec):

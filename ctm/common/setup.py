@@ -16,10 +16,10 @@ from ctm.common.disturbance import disturbance_table
 from ctm.common.gateway import Gateway, Limits
 from ctm.common.methods import Gains, make_estimate
 from ctm.common.robots import Robot, load_robot
-from ctm.common.scenario import Scenario, ScenarioError, per_joint
+from ctm.common.scenario import Scenario, ScenarioError, Trajectory, per_joint
 from ctm.common.sensors import Encoder, Tachometer
 from ctm.common.stability import StabilityReport, check
-from ctm.common.trajectory import Reference
+from ctm.common.trajectory import FourierSeries, Reference
 
 if TYPE_CHECKING:
     from ctm.common.mujoco_model import MujocoPlant
@@ -80,7 +80,30 @@ def reference_of(scenario: Scenario, robot: Robot) -> Reference:
     target = (per_joint(tr.target, dof, "trajectory.target") if tr.target is not None
               else start + per_joint(tr.offset, dof, "trajectory.offset"))
     tc = per_joint(tr.time_constant, dof, "trajectory.time_constant")
-    return Reference(tr.kind, start, target, tr.duration, tc)
+    return Reference(tr.kind, start, target, tr.duration, tc, fourier_of(tr, dof) if tr.kind == "fourier" else None)
+
+
+def fourier_of(tr: Trajectory, dof: int) -> FourierSeries:
+    """The excitation series of a `fourier` trajectory, or a ScenarioError naming the field."""
+    if tr.sine is None or tr.cosine is None:
+        raise ScenarioError("trajectory: kind \"fourier\" needs sine and cosine coefficients (`ctm excite` designs them)")
+    shapes = {name: (len(rows), {len(row) for row in rows}) for name, rows in (("sine", tr.sine), ("cosine", tr.cosine))}
+    harmonics = {len(row) for rows in (tr.sine, tr.cosine) for row in rows}
+    for name, (joints, lengths) in shapes.items():
+        if joints != dof:
+            raise ScenarioError(f"trajectory.{name}: expected {dof} rows (one per joint), got {joints}")
+    if len(harmonics) != 1 or 0 in harmonics:
+        raise ScenarioError("trajectory.sine, trajectory.cosine: every joint needs the same number (at least 1) "
+                            f"of harmonics in both, got {sorted(harmonics)}")
+    series = FourierSeries(tr.period, np.array(tr.sine, dtype=float), np.array(tr.cosine, dtype=float))
+    dq0, ddq0 = series.start_rates()
+    fastest = 2 * np.pi / tr.period * series.sine.shape[1]
+    tolerance = 1e-9 * (1.0 + fastest) ** 2 * max(1.0, float(np.abs(series.sine).max()), float(np.abs(series.cosine).max()))
+    for name, rate, rule in (("sine", dq0, "Σ_l l·sine[j][l−1] = 0"), ("cosine", ddq0, "Σ_l l²·cosine[j][l−1] = 0")):
+        if (moving := np.abs(rate) > tolerance).any():
+            raise ScenarioError(f"trajectory.{name}: joint {int(np.argmax(moving)) + 1} does not start at rest "
+                                f"({rule})")
+    return series
 
 
 def controller_of(scenario: Scenario, robot: Robot | None = None) -> ComputedTorque:

@@ -35,6 +35,8 @@ class Trace:
     safe: np.ndarray  # the State said the drive was held in its safe state
     misses: int = 0
     events: list[dict] = field(default_factory=list)
+    q_measured: np.ndarray | None = None  # the States' q: what the controller saw (quantised, say)
+    applied: np.ndarray | None = None  # the States' applied torque over [t − T, t); NaN where the drive cannot say
 
     @property
     def ticks(self) -> int:
@@ -95,4 +97,6 @@ class TraceBuilder:
             safe=np.array([self.states[s].safe for s in seqs]),
             misses=last.misses,
             events=self.events,
+            q_measured=stack(self.states, "q"),
+            applied=np.array([self.states[s].applied or [np.nan] * len(self.states[s].q) for s in seqs], dtype=float),
         )

@@ -359,6 +359,12 @@ from ctm.apps import agent as _agent  # noqa: E402
 
 app.command("agent")(_agent.command)
 
+# From a log to a better model: excitation, identification, and estimators replayed on a recorded run.
+from ctm.apps import excite as _excite, identify as _identify  # noqa: E402
+
+app.command("excite")(_excite.command)
+app.command("identify")(_identify.command)
+
 
 if __name__ == "__main__":
     app()

@@ -1,7 +1,7 @@
 """The computed-torque controller: reference, velocity source and the law (9), (10), (15).
 
     e = q_d − q,  ê = q̇_d − v̂,  u = −K_p e − K_v ê,  ν = q̈_d − u + u_ψ,
-    τ = M(q) ν + V(q, v̂) + G(q)
+    τ = M(q) ν + V(q, v̂) + G(q)  (+ F_v v̂ + F_c tanh(v̂/ε) on a model that knows the friction)
 
 Its observer is driven by what the drive applied over the last sample, as the plant reports it
 in each State (`Applied`), not by what the controller sent: a torque the gateway clamped is
@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ctm.common.friction import Friction
 from ctm.common.methods import Estimate, Gains
 from ctm.common.robots import Robot
 from ctm.common.trajectory import Reference
@@ -63,8 +64,10 @@ def command(gains: Gains, q: np.ndarray, v_hat: np.ndarray, u_psi: np.ndarray,
 
 class ComputedTorque:
     def __init__(self, robot: Robot, reference: Reference, estimate: Estimate, gains: Gains,
-                 q0: np.ndarray, observer_q0: np.ndarray, ticks: int, period: float) -> None:
+                 q0: np.ndarray, observer_q0: np.ndarray, ticks: int, period: float,
+                 friction: Friction | None = None) -> None:
         self.robot = robot
+        self.friction = friction  # compensated, at the estimated velocity
         self.reference = reference
         self.estimate = estimate
         self.gains = gains
@@ -90,7 +93,10 @@ class ComputedTorque:
         # Clamped (in the terms it was computed with), or the safe state's (of the position now, at rest).
         at, v_hat = (q, self.zero) if sent is None else (sent.q, sent.v_hat)
         tau = np.asarray(applied.tau, dtype=float)
-        return np.linalg.solve(self.robot.mass(at), tau - self.robot.nonlinear(at, v_hat))
+        return np.linalg.solve(self.robot.mass(at), tau - self.robot.nonlinear(at, v_hat) - self.compensation(v_hat))
+
+    def compensation(self, v_hat: np.ndarray) -> np.ndarray:
+        return self.zero if self.friction is None else -self.friction.torque(v_hat)
 
     def step(self, seq: int, t: float, q: np.ndarray, dq: np.ndarray | None, applied: Applied) -> Output:
         if applied.safe:
@@ -101,6 +107,8 @@ class ComputedTorque:
         q_d, dq_d, ddq_d = self.reference_at(seq, t)
         u, nu = command(self.gains, q, v_hat, u_psi, q_d, dq_d, ddq_d)
         tau = self.robot.inverse_dynamics(q, v_hat, nu)  # M(q) ν + V(q, v̂) + G(q), by RNEA
+        if self.friction is not None:
+            tau = tau + self.compensation(v_hat)
         self.sent[seq] = Sent(nu, tau.tolist(), q, v_hat)
         self.sent.pop(seq - KEPT, None)
         return Output(tau, q_d, dq_d, q_hat, v_hat, u, u_psi)

@@ -319,8 +319,10 @@ def _to_log_cholesky(p: np.ndarray) -> np.ndarray:
 
 
 def physically_valid(p: np.ndarray) -> bool:
-    """A body's mass positive and its inertia tensor valid: its pseudo-inertia positive definite."""
-    return bool(p[0] > 0.0 and np.linalg.eigvalsh(_pseudo_inertia(p)).min() > 0.0)
+    """A body's mass positive and its inertia tensor valid (triangle inequalities included): its
+    pseudo-inertia positive semi-definite (a body on the boundary is flat, or a point)."""
+    eigen = np.linalg.eigvalsh(_pseudo_inertia(p))
+    return bool(p[0] > 0.0 and eigen.min() >= -1e-12 * eigen.max())
 
 
 def consistent_parameters(base: BaseParameters, theta: np.ndarray, std: np.ndarray, nominal: np.ndarray,

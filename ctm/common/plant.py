@@ -15,13 +15,13 @@ large: a step whose error estimate exceeds `TOLERANCE` is halved.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
 from scipy.linalg import blas, lapack
 from scipy.special import hyp1f1
 
+from ctm.common.friction import Friction  # noqa: F401  (the plant's, re-exported)
 from ctm.common.robots import Robot
 
 DEFAULT_SUBSTEPS = 1
@@ -66,18 +66,6 @@ _POWERS = np.array([[0], [1], [1], [2], [2], [2], [0], [1], [1], [1], [1], [1], 
 def _scaled(h: float) -> tuple[np.ndarray, np.ndarray]:
     """The coefficients times h^power, and where the φ rows are taken, per λ (−h/2 or −h)."""
     return _COEFFICIENTS * h ** _POWERS, -h * _PHI_AT
-
-
-@dataclass(frozen=True)
-class Friction:
-    """τ_f = −(f_v q̇ + f_c tanh(q̇/ε)): viscous plus smoothed Coulomb friction, per joint."""
-
-    viscous: np.ndarray
-    coulomb: np.ndarray
-    smoothing: float = 0.01
-
-    def torque(self, dq: np.ndarray) -> np.ndarray:
-        return -(self.viscous * dq + self.coulomb * np.tanh(dq / self.smoothing))
 
 
 class RigidBodyPlant:

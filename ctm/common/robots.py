@@ -143,6 +143,14 @@ class Robot:
         return Robot(self.name, model, self.q_home.copy())
 
 
+    def with_bodies(self, parameters: np.ndarray) -> Robot:
+        """The same kinematics with every body's dynamic parameters replaced (one row of Pinocchio's ten per joint)."""
+        model = copy.deepcopy(self.model)
+        for i, row in enumerate(parameters, start=1):
+            model.inertias[i] = pin.Inertia.FromDynamicParameters(np.asarray(row, dtype=float))
+        return Robot(self.name, model, self.q_home.copy())
+
+
 # The Panda's usual ready pose. panda6 locks joint 2 at its −π/4 there: locked at 0, joints 1 and 3
 # would be coaxial and the 6-link arm kinematically degenerate.
 PANDA_HOME = np.array([0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4])

@@ -19,6 +19,8 @@ import msgspec
 import numpy as np
 from msgspec import Meta
 
+from ctm.common.identified import IdentifiedModel, ModelError, read_model
+
 # msgspec has no "finite" constraint: bounding by the largest float refuses inf, and NaN fails
 # every comparison, so it is refused by any bound.
 _BIG = sys.float_info.max
@@ -111,6 +113,9 @@ class Control(Spec):
     cdl_gamma: PositivePerJoint | None = None  # CDL's Q(s) = γ/p(s); None: γ = L_ψ (PM-equivalent)
     discretisation: Literal["exact", "euler"] = "exact"
     allow_unstable: bool = False  # run even if the sampled closed loop is unstable
+    # The controller's model (`ctm identify` writes one; in a file, `control.model = "model.toml"`, read when
+    # the scenario is loaded and carried in it): its CTM cancels these dynamics, the plant keeps its own.
+    model: IdentifiedModel | None = None
 
 
 class Clock(Spec):
@@ -264,10 +269,25 @@ def load_table(source: str, overrides: Sequence[str] = ()) -> tuple[str, dict]:
 def load_scenario(source: str, overrides: Sequence[str] = ()) -> Scenario:
     """A built-in scenario by name, or a TOML file by path, with `FIELD=VALUE` overrides applied."""
     name, table = load_table(source, overrides)
+    _read_model(table, source)
     # Where a run goes (`[deploy]`, common/agents.py) is not what it is: not part of the scenario,
     # nor of its hash, so the same experiment placed anywhere is the same experiment.
     table.pop("deploy", None)
     return from_dict(table, name)
+
+
+def _read_model(table: dict, source: str) -> None:
+    """Put the model file that `control.model` names into the table: a path as given, else beside the scenario."""
+    control = table.get("control")
+    if not isinstance(control, dict) or not isinstance(control.get("model"), str):
+        return
+    path = Path(control["model"])
+    if not path.is_absolute() and not path.exists() and Path(source).suffix == ".toml":
+        path = Path(source).parent / path
+    try:
+        control["model"] = msgspec.to_builtins(read_model(path))
+    except ModelError as err:
+        raise ScenarioError(str(err)) from None
 
 
 def to_json(scenario: Scenario) -> bytes:

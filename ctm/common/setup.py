@@ -13,6 +13,7 @@ import numpy as np
 
 from ctm.common.ctm import ComputedTorque
 from ctm.common.disturbance import disturbance_table
+from ctm.common.friction import Friction
 from ctm.common.gateway import Gateway, Limits
 from ctm.common.methods import Gains, make_estimate
 from ctm.common.robots import Robot, load_robot
@@ -31,6 +32,18 @@ def robot_of(scenario: Scenario) -> Robot:
         return load_robot(scenario.robot)
     except (ValueError, FileNotFoundError) as err:
         raise ScenarioError(f"robot: {err}") from None
+
+
+def controller_robot_of(scenario: Scenario, robot: Robot | None = None) -> Robot:
+    """The controller's model: the scenario's robot, its bodies those of `control.model` where it names one."""
+    robot = robot or robot_of(scenario)
+    model = scenario.control.model
+    if model is None:
+        return robot
+    if model.robot != scenario.robot or model.joints != robot.joint_names:
+        raise ScenarioError(f"control.model: identified for robot {model.robot} (joints {', '.join(model.joints)}), "
+                            f"but the scenario's robot is {scenario.robot} (joints {', '.join(robot.joint_names)})")
+    return robot.with_bodies(np.array(model.bodies, dtype=float))
 
 
 def initial_q(scenario: Scenario, robot: Robot) -> np.ndarray:
@@ -107,15 +120,27 @@ def fourier_of(tr: Trajectory, dof: int) -> FourierSeries:
 
 
 def controller_of(scenario: Scenario, robot: Robot | None = None) -> ComputedTorque:
-    """The controller, on the nominal model; refuses gains that fail the sampled check."""
-    robot = robot or robot_of(scenario)
+    """The controller, on the nominal model (or `control.model`); refuses gains that fail the sampled check."""
+    robot = controller_robot_of(scenario, robot)
     require_stable(scenario, robot.dof)
     gains = gains_of(scenario, robot.dof)
     estimate = make_estimate(scenario.control.method, gains, scenario.period, scenario.control.discretisation)
     q0 = initial_q(scenario, robot)
     observer_q0 = q0 if scenario.initial.observer == "measured" else np.zeros(robot.dof)
     return ComputedTorque(robot, reference_of(scenario, robot), estimate, gains, q0, observer_q0, scenario.steps,
-                          scenario.period)
+                          scenario.period, friction_of(scenario))
+
+
+# [rad/s] the controller's Coulomb compensation is tanh(v̂/ε): identification fits it above this speed only
+COMPENSATION_SMOOTHING = 0.05
+
+
+def friction_of(scenario: Scenario) -> Friction | None:
+    """The friction the controller compensates: that of `control.model`, if it names one."""
+    model = scenario.control.model
+    if model is None:
+        return None
+    return Friction(np.array(model.viscous, dtype=float), np.array(model.coulomb, dtype=float), COMPENSATION_SMOOTHING)
 
 
 def _mismatch_of(scenario: Scenario, dof: int) -> dict:

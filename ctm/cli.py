@@ -360,10 +360,11 @@ from ctm.apps import agent as _agent  # noqa: E402
 app.command("agent")(_agent.command)
 
 # From a log to a better model: excitation, identification, and estimators replayed on a recorded run.
-from ctm.apps import excite as _excite, identify as _identify  # noqa: E402
+from ctm.apps import excite as _excite, identify as _identify, replay as _replay  # noqa: E402
 
 app.command("excite")(_excite.command)
 app.command("identify")(_identify.command)
+app.command("replay")(_replay.command)
 
 
 if __name__ == "__main__":

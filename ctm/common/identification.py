@@ -41,9 +41,10 @@ CUTOFF = 10.0  # the zero-phase low-pass [Hz]: far above an excitation's harmoni
 ORDER = 4  # its order
 EDGE = 2.0  # periods of the cut-off dropped at either end: where the filter has not settled
 MIN_SPEED = 0.05  # [rad/s] a joint's rows enter the regression (and its fit) only while it moves faster
-STRIDE = 5  # every this many ticks enter the regression: neighbouring filtered samples carry no new information
+STRIDE = 10  # every this many ticks enter the regression: neighbouring filtered samples carry no new information
 MAX_CONDITION = 2000.0  # of the column-normalised base regressor: beyond, a parameter is not excited enough
 PRIOR_WEIGHT = 1e-3  # of the nominal model in the full fit: it decides only what the data cannot see
+MAX_EVALUATIONS = 200  # of the consistent fit
 LENGTH = 0.1  # [m] the scale of first and second moments against the mass, for the prior's units
 
 
@@ -190,12 +191,21 @@ def zero_phase(samples: Samples, period: float, cutoff: float = CUTOFF, stride: 
     if not cutoff < 0.5 / period:
         raise IdentificationError(f"the filter's cut-off {cutoff:g} Hz must be below the log's Nyquist frequency "
                                   f"{0.5 / period:g} Hz")
-    sos = signal.butter(ORDER, cutoff, fs=1.0 / period, output="sos")
+    sos = _low_pass(period, cutoff)
     q = signal.sosfiltfilt(sos, samples.q, axis=0)
     dq = np.gradient(q, period, axis=0)
     keep = slice(edge, -edge, stride)
     return Filtered(q[keep], dq[keep], np.gradient(dq, period, axis=0)[keep],
                     signal.sosfiltfilt(sos, samples.tau, axis=0)[keep])
+
+
+def _low_pass(period: float, cutoff: float) -> np.ndarray:
+    return signal.butter(ORDER, cutoff, fs=1.0 / period, output="sos")
+
+
+def zero_phase_velocity(q: np.ndarray, period: float, cutoff: float = CUTOFF) -> np.ndarray:
+    """q̇ of measured positions, offline: the zero-phase low-pass, then central differences."""
+    return np.gradient(signal.sosfiltfilt(_low_pass(period, cutoff), q, axis=0), period, axis=0)
 
 
 @dataclass(frozen=True)
@@ -279,6 +289,9 @@ def _dynamic(j: np.ndarray) -> np.ndarray:
 
 _UPPER = np.triu_indices(4)
 _DIAGONAL = np.array([k for k, (r, c) in enumerate(zip(*_UPPER)) if r == c])
+_UNIT = np.zeros((10, 4, 4))
+_UNIT[np.arange(10), _UPPER[0], _UPPER[1]] = 1.0
+_IS_DIAGONAL = np.isin(np.arange(10), _DIAGONAL)
 # dynamic parameters (Pinocchio's order) from a pseudo-inertia: p = D · vec(J), linear
 _FROM_PSEUDO = np.array([_dynamic(e.reshape(4, 4)) for e in np.eye(16)]).T
 
@@ -298,10 +311,7 @@ def _rigid(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     j = np.einsum("bik,bjk->bij", u, u)
     p = j.reshape(-1, 16) @ _FROM_PSEUDO.T
     # dJ = dU Uᵀ + U dUᵀ for the unit change of each entry of U (a diagonal one scaled by its exp)
-    unit = np.zeros((10, 4, 4))
-    unit[np.arange(10), _UPPER[0], _UPPER[1]] = 1.0
-    du = unit[None] * np.where(np.isin(np.arange(10), _DIAGONAL), 1.0, 0.0)[None, :, None, None] * u[:, None] \
-        + unit[None] * np.where(np.isin(np.arange(10), _DIAGONAL), 0.0, 1.0)[None, :, None, None]
+    du = _UNIT[None] * np.where(_IS_DIAGONAL[None, :, None, None], u[:, None], 1.0)
     dj = np.einsum("bkil,bjl->bkij", du, u)
     dj = dj + np.swapaxes(dj, 2, 3)
     return p, np.einsum("pq,bkq->bpk", _FROM_PSEUDO, dj.reshape(x.shape[0], 10, 16))
@@ -350,7 +360,9 @@ def consistent_parameters(base: BaseParameters, theta: np.ndarray, std: np.ndarr
         return np.vstack([weighted @ dp, prior[:, None] * dp])
 
     start = np.concatenate([_to_log_cholesky(b) for b in bodies])
-    solution = optimize.least_squares(residual, start, jac=jacobian, method="lm", x_scale="jac")
+    # A body the data puts on the boundary of validity (flat) drives a log-diagonal towards −∞, without end:
+    # the evaluations are capped, the fit is long done by then.
+    solution = optimize.least_squares(residual, start, jac=jacobian, method="lm", x_scale="jac", max_nfev=MAX_EVALUATIONS)
     return np.concatenate([_rigid(solution.x.reshape(dof, BODY))[0].ravel(), friction])
 
 

@@ -269,14 +269,14 @@ def load_table(source: str, overrides: Sequence[str] = ()) -> tuple[str, dict]:
 def load_scenario(source: str, overrides: Sequence[str] = ()) -> Scenario:
     """A built-in scenario by name, or a TOML file by path, with `FIELD=VALUE` overrides applied."""
     name, table = load_table(source, overrides)
-    _read_model(table, source)
+    resolve_model(table, source)
     # Where a run goes (`[deploy]`, common/agents.py) is not what it is: not part of the scenario,
     # nor of its hash, so the same experiment placed anywhere is the same experiment.
     table.pop("deploy", None)
     return from_dict(table, name)
 
 
-def _read_model(table: dict, source: str) -> None:
+def resolve_model(table: dict, source: str) -> None:
     """Put the model file that `control.model` names into the table: a path as given, else beside the scenario."""
     control = table.get("control")
     if not isinstance(control, dict) or not isinstance(control.get("model"), str):

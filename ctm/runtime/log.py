@@ -29,7 +29,7 @@ from mcap.summary import Summary
 from mcap.writer import CompressionType, Writer
 from zstandard import ZstdError
 
-from ctm.common.messages import MESSAGES, SCHEMA_HASH, TICK_KINDS, json_schema_bytes
+from ctm.common.messages import MESSAGES, SCHEMA_HASH, TICK_KINDS, State, json_schema_bytes
 from ctm.common.scenario import Scenario, from_json, to_json
 from ctm.common.trace import Trace, TraceBuilder
 from ctm.runtime.views import VIEW_TOPICS, view_schema
@@ -148,6 +148,7 @@ class Log:
     warning: str = ""
     events: list[dict] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)  # damage, one line each: what could not be read
+    states: list[State] = field(default_factory=list)  # the trace's ticks' States, as recorded
 
 
 def read_log(path: Path) -> Log:
@@ -342,7 +343,7 @@ class _Reading:
             warning = (f"{self.path}: log is truncated (the recorder did not finish it); read {trace.ticks} ticks "
                        f"up to t = {trace.t[-1]:.3f} s of {scenario.duration:g} s")
         return Log(trace, run.get("run_id", ""), run, self.counts, self.finished, warning, builder.events,
-                   self.damage(set(trace.seq.tolist()), scenario.steps))
+                   self.damage(set(trace.seq.tolist()), scenario.steps), [builder.states[s] for s in trace.seq.tolist()])
 
 
 def _chunk_damage(err: Exception) -> str:

@@ -47,8 +47,10 @@ def command(
         table = table | {"name": f"{base.name}-excite", "duration": period * periods,
                          "description": f"excitation of {base.robot} for `ctm identify`: {harmonics} harmonics of "
                                         f"{period:g} s, condition number {found.condition:.1f}",
-                         "trajectory": {"kind": "fourier", "start": "initial", "period": period,
-                                        "sine": found.series.sine.tolist(), "cosine": found.series.cosine.tolist()}}
+                         # the base's own reference kept beside: trajectory.kind switches back to it
+                         "trajectory": table.get("trajectory", {}) | {
+                             "kind": "fourier", "start": "initial", "period": period,
+                             "sine": found.series.sine.tolist(), "cosine": found.series.cosine.tolist()}}
         validate(from_dict(table, str(out)))
     except (ScenarioError, ValueError) as error:
         err.print(f"[red]error:[/red] {error}", highlight=False)

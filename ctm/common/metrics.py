@@ -15,6 +15,7 @@ reports in its Telemetry (a log whose Telemetry departs from it is flagged, and 
   torques that came too late to be used, and ticks the realtime plant itself started more than
   half a period late (overruns: it could not keep the clock).
 - The outcome (ok, degraded, safe-state, aborted) and its reason (common/outcome.py).
+- Where the controller ran on an identified model (`control.model`), which: its robot and source run.
 """
 
 from __future__ import annotations
@@ -69,6 +70,8 @@ def evaluate(trace: Trace, steady_window: float | None = None, complete: bool = 
         "rms_velocity_estimation_error": None if trace.dq is None else rms(trace.dq - trace.dq_hat),
         "rms_torque": rms(trace.tau),
     }
+    if (model := trace.scenario.control.model) is not None:  # the controller ran on an identified model
+        result["model"] = {"robot": model.robot, "source": model.source, "condition": model.condition}
     if trace.dq is None:
         result["absent"] = {"rms_velocity_estimation_error": (
             f"no ground truth: drive {trace.scenario.plant.drive} is not a simulator, so the log has no true "

@@ -121,7 +121,7 @@ def test_no_applied_torques_and_too_short_are_refused(panda6):
     _, robot, truth = panda6
     t = np.arange(100) * PERIOD
     with pytest.raises(IdentificationError, match="no applied torques"):
-        samples_of(t, np.zeros((100, 6)), np.full((100, 6), np.nan), robot.joint_names)
+        samples_of(t, np.zeros((100, 6)), np.full((100, 6), np.nan))
     short = synthetic(robot, truth, series(6), 0.3)
     with pytest.raises(IdentificationError, match="too short"):
         identify(robot, short, PERIOD)
@@ -199,3 +199,18 @@ def test_identify_refuses_a_log_without_applied_torques_in_one_line(tmp_path):
     assert result.exit_code == 2
     assert "no applied torques" in result.output and len(result.output.strip().splitlines()) == 1
     assert not (tmp_path / "m.toml").exists()
+
+
+def test_a_designed_excitation_keeps_the_limits_and_starts_at_rest():
+    from ctm.common.excitation import design
+    from ctm.common.robots import load_robot
+
+    robot = load_robot("two-link")
+    found = design(robot, np.zeros(2), period=4.0, harmonics=3, amplitude=0.5, velocity_share=0.5, torque_share=0.2,
+                   candidates=3, iterations=2, samples=100)
+    q, dq, _ = found.series.table(np.linspace(0.0, 4.0, 2001))
+    assert np.abs(q).max(axis=0).max() <= 0.5 + 1e-9
+    assert np.all(np.abs(dq).max(axis=0) <= 0.5 * robot.model.velocityLimit + 1e-9)
+    assert np.all(found.peak_torque <= 0.2 * robot.torque_limit + 1e-9)
+    assert np.allclose(found.series.start_rates(), 0.0, atol=1e-9)
+    assert 1.0 <= found.condition < 1e4

@@ -11,7 +11,7 @@ import numpy as np
 import typer
 from rich.console import Console
 
-from ctm.common.scenario import ScenarioError, from_dict, load_table
+from ctm.common.scenario import ScenarioError, from_dict, load_scenario, load_table
 
 
 def command(
@@ -40,8 +40,8 @@ def command(
             err.print(f"[red]error:[/red] {name} must be a finite number > 0, got {value:g}", highlight=False)
             raise typer.Exit(2)
     try:
-        name, table = load_table(scenario, set_ or [])
-        base = from_dict(dict(table), name)
+        _, table = load_table(scenario, set_ or [])
+        base = load_scenario(scenario, set_ or [])
         robot = robot_of(base)
         found = design(robot, initial_q(base, robot), period, harmonics, amplitude, velocity_share, torque_share, seed)
         table = table | {"name": f"{base.name}-excite", "duration": period * periods,

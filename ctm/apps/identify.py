@@ -28,7 +28,7 @@ def fail(message: str) -> None:
 def log_samples(path: Path) -> tuple[Log, Samples]:
     log = read_log(path)
     trace = log.trace
-    return log, samples_of(trace.t, trace.q_measured, trace.applied, [])
+    return log, samples_of(trace.t, trace.q_measured, trace.applied)
 
 
 def model_of(identification: Identification, robot: str, joints: list[str], source: str) -> IdentifiedModel:

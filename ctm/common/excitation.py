@@ -64,6 +64,7 @@ class _Problem:
         l = np.arange(1, harmonics + 1, dtype=float)
         self.sine_basis, self.cosine_basis = _basis(l), _basis(l**2)  # q̇(0) = 0, q̈(0) = 0
         self.t = np.arange(samples) * period / samples
+        self.dense = np.linspace(0.0, period, 40 * harmonics * 25 + 1)  # where the bounds are kept: between samples too
         self.columns = base_parameters(robot).independent
         self.free = self.sine_basis.shape[1]
 
@@ -73,7 +74,7 @@ class _Problem:
         x = x.reshape(dof, 2, self.free)
         sine, cosine = x[:, 0] @ self.sine_basis.T, x[:, 1] @ self.cosine_basis.T
         raw = FourierSeries(self.period, sine, cosine)
-        q, dq, _ = raw.table(self.t)
+        q, dq, _ = raw.table(self.dense)
         scale = np.minimum(self.bounds.amplitude / np.abs(q).max(axis=0), self.bounds.velocity / np.abs(dq).max(axis=0))
         return FourierSeries(self.period, sine * scale[:, None], cosine * scale[:, None])
 
@@ -116,5 +117,5 @@ def design(robot: Robot, q0: np.ndarray, period: float = 10.0, harmonics: int = 
             break
         shrink = 0.95 / excess ** 0.5
         series = FourierSeries(period, series.sine * shrink, series.cosine * shrink)
-    q, dq, _ = series.table(problem.t)
+    q, dq, _ = series.table(problem.dense)
     return Design(series, problem.condition(series), np.abs(dq).max(axis=0), problem.peak_torque(series))

@@ -127,7 +127,7 @@ class Samples:
     tau: np.ndarray
 
 
-def samples_of(t: np.ndarray, q: np.ndarray, applied: np.ndarray | None, joints: list[str]) -> Samples:
+def samples_of(t: np.ndarray, q: np.ndarray, applied: np.ndarray | None) -> Samples:
     """Samples from a run's ticks: `applied[k]` is the torque the drive applied over [t_{k−1}, t_k)
     (State.applied, NaN where the drive could not say). The torque at t_k is the mean of the two
     intervals around it; the longest stretch with every torque known is kept."""

@@ -21,7 +21,7 @@ import pinocchio as pin
 from scipy.linalg import blas, lapack
 from scipy.special import hyp1f1
 
-from ctm.common.friction import Friction  # noqa: F401  (the plant's, re-exported)
+from ctm.common.friction import Friction
 from ctm.common.robots import Robot
 
 DEFAULT_SUBSTEPS = 1

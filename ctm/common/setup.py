@@ -100,11 +100,10 @@ def fourier_of(tr: Trajectory, dof: int) -> FourierSeries:
     """The excitation series of a `fourier` trajectory, or a ScenarioError naming the field."""
     if tr.sine is None or tr.cosine is None:
         raise ScenarioError("trajectory: kind \"fourier\" needs sine and cosine coefficients (`ctm excite` designs them)")
-    shapes = {name: (len(rows), {len(row) for row in rows}) for name, rows in (("sine", tr.sine), ("cosine", tr.cosine))}
+    for name, rows in (("sine", tr.sine), ("cosine", tr.cosine)):
+        if len(rows) != dof:
+            raise ScenarioError(f"trajectory.{name}: expected {dof} rows (one per joint), got {len(rows)}")
     harmonics = {len(row) for rows in (tr.sine, tr.cosine) for row in rows}
-    for name, (joints, lengths) in shapes.items():
-        if joints != dof:
-            raise ScenarioError(f"trajectory.{name}: expected {dof} rows (one per joint), got {joints}")
     if len(harmonics) != 1 or 0 in harmonics:
         raise ScenarioError("trajectory.sine, trajectory.cosine: every joint needs the same number (at least 1) "
                             f"of harmonics in both, got {sorted(harmonics)}")

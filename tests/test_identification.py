@@ -214,3 +214,25 @@ def test_a_designed_excitation_keeps_the_limits_and_starts_at_rest():
     assert np.all(found.peak_torque <= 0.2 * robot.torque_limit + 1e-9)
     assert np.allclose(found.series.start_rates(), 0.0, atol=1e-9)
     assert 1.0 <= found.condition < 1e4
+
+
+def test_ctm_excite_writes_a_scenario_that_runs_its_excitation(tmp_path):
+    out = tmp_path / "excite.toml"
+    result = runner.invoke(app, ["excite", "paper-2link", "--out", str(out), "--period", "4", "--harmonics", "3"])
+    assert result.exit_code == 0, result.output
+    assert "condition number" in result.output
+    scenario = load_scenario(str(out))
+    assert scenario.trajectory.kind == "fourier" and scenario.duration == 4.0
+    reference = reference_of(scenario, robot_of(scenario))
+    assert np.abs(reference.table(np.linspace(0, 4, 401))[1]).max() > 0.1  # it moves
+    assert runner.invoke(app, ["excite", "paper-2link", "--out", str(out), "--period", "-1"]).exit_code == 2
+
+
+def test_a_model_file_is_found_beside_its_scenario(panda6, tmp_path):
+    _, robot, truth = panda6
+    (tmp_path / "model.toml").write_bytes(msgspec.toml.encode(model_of(robot, truth)))
+    (tmp_path / "arm.toml").write_text('robot = "panda6"\n[control]\nmodel = "model.toml"\n')
+    scenario = load_scenario(str(tmp_path / "arm.toml"))
+    assert scenario.control.model.bodies == model_of(robot, truth).bodies
+    with pytest.raises(ScenarioError, match="control.model: .*missing.toml"):
+        load_scenario(str(tmp_path / "arm.toml"), ["control.model=missing.toml"])

@@ -77,6 +77,9 @@ def gains(
     method: Annotated[MethodName, typer.Option(help="control method")] = MethodName.PM,
     discretisation: Annotated[str, typer.Option(help="observer sampling: exact or euler")] = "exact",
     inertia_scale: Annotated[float, typer.Option(help="β = M⁻¹M̂ of the plant (1: exact model)")] = 1.0,
+    model: Annotated[Optional[Path], typer.Option(
+        help="an identified model (`ctm identify`): also check at the extremes of β between it (the arm) and "
+             "its robot's written-down model (the controller's, without control.model)")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
 ) -> None:
     """Check a gain set: A_F and A_L eigenvalues, the Routh bound, the sampled closed loop.
@@ -98,6 +101,8 @@ def gains(
     except ValueError as err:
         fail(str(err))
     report = check(method.value, estimate, g, 1.0 / rate, delay, inertia_scale)
+    found = None if model is None else identified_inertia_ratio(model)
+    extremes = [] if found is None else [check(method.value, estimate, g, 1.0 / rate, delay, beta) for beta in found]
     if as_json:
         print(json.dumps({
             "method": method.value, "wc": wc, "wo": wo, "lpsi": lpsi, "rate": rate, "delay": delay,
@@ -106,6 +111,9 @@ def gains(
             "routh_bound": report.routh_bound[0], "spectral_radius": report.spectral_radius[0],
             "eigenvalues": {k: [[p.real, p.imag] for p in v] for k, v in report.continuous_poles[0].items()},
             "failures": report.failures(),
+            **({} if found is None else {"identified_inertia_scale": list(found),
+                                         "identified_spectral_radius": [r.spectral_radius[0] for r in extremes],
+                                         "identified_stable": all(r.stable for r in extremes)}),
         }))
     else:
         for name, poles in report.continuous_poles[0].items():
@@ -116,7 +124,30 @@ def gains(
         console.print(f"continuous: {'stable' if report.continuous_stable else 'UNSTABLE'}")
         console.print(f"sampled at {rate:g} Hz, delay {delay}, {discretisation}: spectral radius "
                       f"{report.spectral_radius[0]:.6f} → {'stable' if report.discrete_stable else 'UNSTABLE'}")
-    raise typer.Exit(0 if report.stable else 1)
+        for beta, extreme in zip(found or (), extremes):
+            console.print(f"the arm as identified against its written-down model, β = {beta:.4f}: spectral radius "
+                          f"{extreme.spectral_radius[0]:.6f} → {'stable' if extreme.stable else 'UNSTABLE'}",
+                          highlight=False)
+    raise typer.Exit(0 if report.stable and all(r.stable for r in extremes) else 1)
+
+
+def identified_inertia_ratio(path: Path) -> tuple[float, float]:
+    """The range of β = M⁻¹M̂ between an identified model (the arm) and its robot's written-down model (the
+    controller's), or a clean exit naming the problem."""
+    import numpy as np
+
+    from ctm.common.identification import inertia_ratio
+    from ctm.common.identified import ModelError, read_model
+    from ctm.common.robots import load_robot
+
+    try:
+        identified = read_model(path)
+        written = load_robot(identified.robot)
+    except (ModelError, ValueError, FileNotFoundError) as err:
+        fail(f"--model: {err}")
+    if identified.joints != written.joint_names:
+        fail(f"--model {path}: its joints ({', '.join(identified.joints)}) are not those of robot {identified.robot}")
+    return inertia_ratio(written, written.with_bodies(np.array(identified.bodies, dtype=float)))
 
 
 @app.command()

@@ -236,3 +236,16 @@ def test_a_model_file_is_found_beside_its_scenario(panda6, tmp_path):
     assert scenario.control.model.bodies == model_of(robot, truth).bodies
     with pytest.raises(ScenarioError, match="control.model: .*missing.toml"):
         load_scenario(str(tmp_path / "arm.toml"), ["control.model=missing.toml"])
+
+
+def test_ctm_gains_checks_the_inertia_error_an_identified_model_reveals(panda6, tmp_path):
+    _, robot, truth = panda6
+    path = tmp_path / "model.toml"
+    path.write_bytes(msgspec.toml.encode(model_of(robot, truth)))
+    result = runner.invoke(app, ["gains", "--wc", "30", "--wo", "50", "--method", "OB", "--model", str(path), "--json"])
+    assert result.exit_code == 0, result.output
+    found = json.loads(result.stdout)
+    low, high = found["identified_inertia_scale"]
+    assert low < 1.0 < high or low < high < 1.0  # the written-down model is off, one way or both
+    assert found["identified_stable"] and len(found["identified_spectral_radius"]) == 2
+    assert runner.invoke(app, ["gains", "--model", str(tmp_path / "none.toml")]).exit_code == 2

@@ -78,6 +78,17 @@ def nominal_parameters(robot: Robot) -> np.ndarray:
     return np.concatenate([*bodies, np.zeros(2 * robot.dof)])
 
 
+def inertia_ratio(controller: Robot, arm: Robot, samples: int = 64, seed: int = 0) -> tuple[float, float]:
+    """The range of β = M⁻¹M̂ (the eigenvalues of the arm's inverse mass matrix times the controller's) over
+    random configurations within the joint limits: the inertia error a gain set must stand (1: exact)."""
+    rng = np.random.default_rng(seed)
+    lower = np.maximum(arm.model.lowerPositionLimit, -np.pi)
+    upper = np.minimum(arm.model.upperPositionLimit, np.pi)
+    found = [linalg.eigh(controller.mass(q), arm.mass(q), eigvals_only=True)
+             for q in rng.uniform(lower, upper, (samples, arm.dof))]
+    return float(np.min(found)), float(np.max(found))
+
+
 @dataclass(frozen=True)
 class BaseParameters:
     """θ_b = π[independent] + β π[dependent]."""

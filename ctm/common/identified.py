@@ -57,9 +57,9 @@ def read_model(path: Path) -> IdentifiedModel:
     try:
         table = tomllib.loads(Path(path).read_text())
     except OSError as err:
-        raise ModelError(f"control.model: {path}: {err.strerror or err}") from None
+        raise ModelError(f"{path}: {err.strerror or err}") from None
     except tomllib.TOMLDecodeError as err:
-        raise ModelError(f"control.model: {path}: not valid TOML: {err}") from None
+        raise ModelError(f"{path}: not valid TOML: {err}") from None
     return model_of(table, str(path))
 
 
@@ -67,10 +67,10 @@ def model_of(table: dict, source: str) -> IdentifiedModel:
     try:
         model = msgspec.convert(table, IdentifiedModel)
     except msgspec.ValidationError as err:
-        raise ModelError(f"control.model: {source}: {err}") from None
+        raise ModelError(f"{source}: {err}") from None
     sizes = {len(model.joints), len(model.bodies), len(model.viscous), len(model.coulomb)}
     if len(sizes) != 1:
-        raise ModelError(f"control.model: {source}: joints, bodies, viscous and coulomb must have one entry per joint")
+        raise ModelError(f"{source}: joints, bodies, viscous and coulomb must have one entry per joint")
     return model
 
 

@@ -287,7 +287,7 @@ def resolve_model(table: dict, source: str) -> None:
     try:
         control["model"] = msgspec.to_builtins(read_model(path))
     except ModelError as err:
-        raise ScenarioError(str(err)) from None
+        raise ScenarioError(f"control.model: {err}") from None
 
 
 def to_json(scenario: Scenario) -> bytes:

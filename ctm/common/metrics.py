@@ -15,6 +15,7 @@ reports in its Telemetry (a log whose Telemetry departs from it is flagged, and 
   torques that came too late to be used, and ticks the realtime plant itself started more than
   half a period late (overruns: it could not keep the clock).
 - The outcome (ok, degraded, safe-state, aborted) and its reason (common/outcome.py).
+- Where the controller ran on an identified model (`control.model`), which: its robot and source run.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from ctm.common.outcome import closing_event, verdict
-from ctm.common.result import Closing, Departure, GatewayCounts, RoundTrip, RunResult
+from ctm.common.result import Closing, Departure, GatewayCounts, ModelUsed, RoundTrip, RunResult
 from ctm.common.trace import Trace
 
 
@@ -73,7 +74,9 @@ def evaluate(trace: Trace, steady_window: float | None = None, complete: bool = 
         outcome=ruling.outcome, reason=ruling.reason,
         closing=None if closing is None else Closing(kind=closing["kind"], seq=closing.get("seq"),
                                                      detail=closing.get("detail")),
-        rtt_us=round_trip(trace) if scenario.clock.mode == "realtime" else None)
+        rtt_us=round_trip(trace) if scenario.clock.mode == "realtime" else None,
+        model=None if (model := scenario.control.model) is None else ModelUsed(
+            robot=model.robot, source=model.source, condition=model.condition))
 
 
 def departure_of(departure: np.ndarray, seq: np.ndarray) -> Departure | None:

@@ -57,6 +57,14 @@ class Departure(Part):
     tick: int
 
 
+class ModelUsed(Part):
+    """The identified model the controller ran on (`control.model`, written by `ctm identify`)."""
+
+    robot: str
+    source: str  # the run id of the log it was identified from
+    condition: float  # of its base regressor
+
+
 class RunResult(Part, omit_defaults=True):
     """One run, evaluated from its log (or, for `--inproc`, from its trace). What a run does not
     have (a log, a round trip, a failure) is left out of its JSON."""
@@ -77,6 +85,7 @@ class RunResult(Part, omit_defaults=True):
     absent: dict[str, str] = {}  # metric → why it could not be computed
     reference_departure: Departure | None = None
     rtt_us: RoundTrip | None = None  # realtime runs
+    model: ModelUsed | None = None  # the controller's model, where it was identified
     # Where the result came from.
     mcap: str | None = None  # the log
     warning: str | None = None  # the log was truncated: the metrics are those of what could be read

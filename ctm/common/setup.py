@@ -13,13 +13,14 @@ import numpy as np
 
 from ctm.common.ctm import ComputedTorque
 from ctm.common.disturbance import disturbance_table
+from ctm.common.friction import Friction
 from ctm.common.gateway import Gateway, Limits
 from ctm.common.methods import Gains, make_estimate
 from ctm.common.robots import Robot, load_robot
-from ctm.common.scenario import Scenario, ScenarioError, per_joint
+from ctm.common.scenario import Scenario, ScenarioError, Trajectory, per_joint
 from ctm.common.sensors import Encoder, Tachometer
 from ctm.common.stability import StabilityReport, check
-from ctm.common.trajectory import Reference
+from ctm.common.trajectory import FourierSeries, Reference
 
 if TYPE_CHECKING:
     from ctm.common.mujoco_model import MujocoPlant
@@ -31,6 +32,18 @@ def robot_of(scenario: Scenario) -> Robot:
         return load_robot(scenario.robot)
     except (ValueError, FileNotFoundError) as err:
         raise ScenarioError(f"robot: {err}") from None
+
+
+def controller_robot_of(scenario: Scenario, robot: Robot | None = None) -> Robot:
+    """The controller's model: the scenario's robot, its bodies those of `control.model` where it names one."""
+    robot = robot or robot_of(scenario)
+    model = scenario.control.model
+    if model is None:
+        return robot
+    if model.robot != scenario.robot or model.joints != robot.joint_names:
+        raise ScenarioError(f"control.model: identified for robot {model.robot} (joints {', '.join(model.joints)}), "
+                            f"but the scenario's robot is {scenario.robot} (joints {', '.join(robot.joint_names)})")
+    return robot.with_bodies(np.array(model.bodies, dtype=float))
 
 
 def initial_q(scenario: Scenario, robot: Robot) -> np.ndarray:
@@ -80,19 +93,53 @@ def reference_of(scenario: Scenario, robot: Robot) -> Reference:
     target = (per_joint(tr.target, dof, "trajectory.target") if tr.target is not None
               else start + per_joint(tr.offset, dof, "trajectory.offset"))
     tc = per_joint(tr.time_constant, dof, "trajectory.time_constant")
-    return Reference(tr.kind, start, target, tr.duration, tc)
+    return Reference(tr.kind, start, target, tr.duration, tc, fourier_of(tr, dof) if tr.kind == "fourier" else None)
+
+
+def fourier_of(tr: Trajectory, dof: int) -> FourierSeries:
+    """The excitation series of a `fourier` trajectory, or a ScenarioError naming the field."""
+    if tr.sine is None or tr.cosine is None:
+        raise ScenarioError("trajectory: kind \"fourier\" needs sine and cosine coefficients (`ctm excite` designs them)")
+    for name, rows in (("sine", tr.sine), ("cosine", tr.cosine)):
+        if len(rows) != dof:
+            raise ScenarioError(f"trajectory.{name}: expected {dof} rows (one per joint), got {len(rows)}")
+    harmonics = {len(row) for rows in (tr.sine, tr.cosine) for row in rows}
+    if len(harmonics) != 1 or 0 in harmonics:
+        raise ScenarioError("trajectory.sine, trajectory.cosine: every joint needs the same number (at least 1) "
+                            f"of harmonics in both, got {sorted(harmonics)}")
+    series = FourierSeries(tr.period, np.array(tr.sine, dtype=float), np.array(tr.cosine, dtype=float))
+    dq0, ddq0 = series.start_rates()
+    fastest = 2 * np.pi / tr.period * series.sine.shape[1]
+    tolerance = 1e-9 * (1.0 + fastest) ** 2 * max(1.0, float(np.abs(series.sine).max()), float(np.abs(series.cosine).max()))
+    for name, rate, rule in (("sine", dq0, "Σ_l l·sine[j][l−1] = 0"), ("cosine", ddq0, "Σ_l l²·cosine[j][l−1] = 0")):
+        if (moving := np.abs(rate) > tolerance).any():
+            raise ScenarioError(f"trajectory.{name}: joint {int(np.argmax(moving)) + 1} does not start at rest "
+                                f"({rule})")
+    return series
 
 
 def controller_of(scenario: Scenario, robot: Robot | None = None) -> ComputedTorque:
-    """The controller, on the nominal model; refuses gains that fail the sampled check."""
-    robot = robot or robot_of(scenario)
+    """The controller, on the nominal model (or `control.model`); refuses gains that fail the sampled check."""
+    robot = controller_robot_of(scenario, robot)
     require_stable(scenario, robot.dof)
     gains = gains_of(scenario, robot.dof)
     estimate = make_estimate(scenario.control.method, gains, scenario.period, scenario.control.discretisation)
     q0 = initial_q(scenario, robot)
     observer_q0 = q0 if scenario.initial.observer == "measured" else np.zeros(robot.dof)
     return ComputedTorque(robot, reference_of(scenario, robot), estimate, gains, q0, observer_q0, scenario.steps,
-                          scenario.period)
+                          scenario.period, friction_of(scenario))
+
+
+# [rad/s] the controller's Coulomb compensation is tanh(v̂/ε): identification fits it above this speed only
+COMPENSATION_SMOOTHING = 0.05
+
+
+def friction_of(scenario: Scenario) -> Friction | None:
+    """The friction the controller compensates: that of `control.model`, if it names one."""
+    model = scenario.control.model
+    if model is None:
+        return None
+    return Friction(np.array(model.viscous, dtype=float), np.array(model.coulomb, dtype=float), COMPENSATION_SMOOTHING)
 
 
 def _mismatch_of(scenario: Scenario, dof: int) -> dict:

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # `python -m ctm.cli`: as the `ctm` executable, `arm` before the imports below
+    from ctm.entry import main
+
+    main()
+
 import json
 import math
 import time
@@ -259,36 +264,13 @@ def show(result: dict, as_json: bool) -> None:
         console.print(f"log: {result['mcap']}", highlight=False, soft_wrap=True)
 
 
-@app.command()
-def arm(
-    run_id: Annotated[str, typer.Argument(metavar="RUN", help="the run id whose plant should leave its safe state")],
-    connect: Annotated[Optional[list[str]], typer.Option("--connect", help="Zenoh endpoint of the run, repeatable")] = None,
-    config: Annotated[Optional[Path], typer.Option("--config", help="Zenoh JSON5 config")] = None,
-    timeout: Annotated[float, typer.Option(help="seconds to wait for the plant's answer")] = 5.0,
-) -> None:
-    """Re-arm a plant's gateway after its watchdog tripped. Exits 0 once re-armed, 1 otherwise."""
-    import zenoh
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True}, add_help_option=False)
+def arm(ctx: typer.Context) -> None:
+    """Re-arm a run's plant after its watchdog tripped, proving the run's key: `ctm arm RUN --key-file FILE
+    [--connect ENDPOINT] [--config FILE] [--timeout S]` (`ctm arm --help`). Exits 0 once re-armed, 1 otherwise."""
+    from ctm.apps.arm import main
 
-    from ctm.common.keys import KeyExprError, rearm_key
-    from ctm.runtime.transport import zenoh_config
-
-    try:
-        key = rearm_key(run_id)
-    except KeyExprError as err:
-        fail(str(err))
-    deadline = time.monotonic() + timeout
-    with zenoh.open(zenoh_config(connect or (), (), config)) as session:
-        # A new session learns of the plant's queryable a moment after it connects (long, on a
-        # loaded machine), and a get that matches no queryable returns at once: ask until answered.
-        while not (replies := list(session.get(key, timeout=max(deadline - time.monotonic(), 0.01)))) \
-                and time.monotonic() < deadline:
-            time.sleep(0.05)
-    for reply in replies:
-        if reply.ok is not None:
-            console.print(f"{run_id}: {reply.ok.payload.to_bytes().decode()}", highlight=False)
-            raise typer.Exit(0)
-    reasons = [reply.err.payload.to_bytes().decode() for reply in replies]
-    fail(f"{run_id}: " + ("; ".join(reasons) or f"no plant of this run answered within {timeout:g} s"), code=1)
+    raise typer.Exit(main(ctx.args))
 
 
 CAPABILITY_WORDS = {"lockstep": "lockstep", "velocity": "velocity", "truth": "truth", "clock": "own-clock"}
@@ -314,16 +296,20 @@ def drives(as_json: Annotated[bool, typer.Option("--json", help="print a JSON li
 
 
 @app.command()
-def key(out: Annotated[Path, typer.Option(help="the key file to write (readable by you only)")]) -> None:
-    """Make a run key: give the same file to a run's plant, controller and recorder (`--key-file`),
-    which then accept only each other's messages. `ctm run` makes one per run by itself."""
+def key(out: Annotated[Path, typer.Option(help="the key file to write (readable by you only)")],
+        run_id: Annotated[str, typer.Option("--run", help="the run the key is for: services of another run refuse it")]) -> None:
+    """Make a run key for one run: give the same file to its plant, controller and recorder
+    (`--key-file`), which then accept only each other's messages. `ctm run` makes one per run by itself."""
+    from ctm.common.keys import KeyExprError, check_run_id
     from ctm.runtime.runkey import write_key
 
     try:
-        write_key(out)
+        write_key(out, check_run_id(run_id))
+    except KeyExprError as err:
+        fail(str(err))
     except OSError as err:
         fail(f"--out {out}: {err.strerror or err}")
-    console.print(f"wrote a run key to {out}", highlight=False)
+    console.print(f"wrote the key of run {run_id} to {out}", highlight=False)
 
 
 @app.command()
@@ -359,6 +345,3 @@ from ctm.apps import agent as _agent  # noqa: E402
 
 app.command("agent")(_agent.command)
 
-
-if __name__ == "__main__":
-    app()

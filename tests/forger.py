@@ -14,7 +14,7 @@ import time
 
 import zenoh
 
-from ctm.common.auth import new_key, tag
+from ctm.common.auth import new_key, seal
 from ctm.common.messages import CODECS, Event, Torque
 from ctm.runtime.transport import zenoh_config
 
@@ -32,7 +32,7 @@ def forge(endpoint: str, run: str, stop: threading.Event) -> int:
                 continue
             state = CODECS["state"].decode(sample.payload.to_bytes())
             torque = CODECS["torque"].encode(Torque(seq=state.seq, t=state.t, tau=[50.0, 50.0]))
-            torques.put(torque, attachment=tag(new_key(), torque))
+            torques.put(torque, attachment=seal(new_key(), f"ctm/{run}/torque", "controller", sent, torque))
             sent += 1
             if sent == 100:  # by now linked to every service of the run
                 session.put(f"ctm/{run}/event", end, attachment=b"\0" * 16)

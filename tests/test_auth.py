@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ctm.common.auth import RunKeyError, authentic, new_key, parse_key, tag
+from ctm.common.auth import TAG_BYTES, Freshness, Origin, RunKeyError, Sealer, new_key, parse_key, seal, verify
 from ctm.common.scenario import load_scenario
 from ctm.apps.launch import free_port, run_distributed
 from ctm.runtime.log import read_log
@@ -19,23 +19,42 @@ RUN = "forged"
 TESTS = Path(__file__).resolve().parent
 
 
-def test_a_tag_is_the_payloads_under_the_key_only() -> None:
+def test_a_seal_binds_the_payload_to_its_key_channel_sender_and_counter() -> None:
     key, payload = new_key(), b"\x82\xa3seq\x07"
-    assert authentic(key, payload, tag(key, payload))
-    assert not authentic(key, payload + b"!", tag(key, payload))
-    assert not authentic(new_key(), payload, tag(key, payload))
-    assert not authentic(key, payload, None) and not authentic(key, payload, b"")
+    sealed = seal(key, "ctm/r1/torque", "controller", 7, payload)
+    assert verify(key, "ctm/r1/torque", payload, sealed) == Origin("controller", 7)
+    assert verify(key, "ctm/r1/torque", payload + b"!", sealed) is None
+    assert verify(key, "ctm/r1/telemetry", payload, sealed) is None  # another channel
+    assert verify(key, "ctm/r2/torque", payload, sealed) is None  # another run under the same key
+    assert verify(new_key(), "ctm/r1/torque", payload, sealed) is None
+    forged_counter = sealed[:TAG_BYTES] + (8).to_bytes(8, "big") + sealed[TAG_BYTES + 8:]
+    assert verify(key, "ctm/r1/torque", payload, forged_counter) is None
+    assert verify(key, "ctm/r1/torque", payload, sealed[:-1] + b"x") is None  # another sender
+    assert all(verify(key, "ctm/r1/torque", payload, bad) is None for bad in (None, b"", sealed[:24]))
+    sealer = Sealer(key, "ctm/r1/torque", "controller")
+    assert [verify(key, "ctm/r1/torque", payload, sealer.seal(payload)).counter for _ in range(3)] == [0, 1, 2]
 
 
-def test_key_files_round_trip_and_bad_ones_are_named(tmp_path: Path) -> None:
-    key = write_key(tmp_path / "run.key")
-    assert read_key(tmp_path / "run.key") == key and (tmp_path / "run.key").stat().st_mode & 0o077 == 0
+def test_only_newer_counters_are_fresh_per_channel_and_sender() -> None:
+    fresh = Freshness()
+    assert fresh.fresh("torque", Origin("controller", 0)) and fresh.fresh("torque", Origin("controller", 2))
+    assert not fresh.fresh("torque", Origin("controller", 2)) and not fresh.fresh("torque", Origin("controller", 1))
+    assert fresh.fresh("event", Origin("controller", 1)) and fresh.fresh("event", Origin("plant", 0))
+
+
+def test_key_files_round_trip_bound_to_their_run_and_bad_ones_are_named(tmp_path: Path) -> None:
+    key = write_key(tmp_path / "run.key", "r1")
+    assert read_key(tmp_path / "run.key", "r1") == key and (tmp_path / "run.key").stat().st_mode & 0o077 == 0
+    with pytest.raises(RunKeyError, match="run.key is the key of run r1, not of run r2: a key serves one run only"):
+        read_key(tmp_path / "run.key", "r2")
     with pytest.raises(RunKeyError, match="f.key: not a ctm run key"):
-        parse_key("zz", "f.key")
+        parse_key("zz", "f.key", "r1")
     with pytest.raises(RunKeyError, match="a ctm run key has 32 bytes, this one 2"):
-        parse_key("abcd", "f.key")
+        parse_key("abcd r1", "f.key", "r1")
+    with pytest.raises(RunKeyError, match="f.key: a key file names the run it is for"):
+        parse_key(key.hex(), "f.key", "r1")
     with pytest.raises(RunKeyError, match="No such file"):
-        read_key(tmp_path / "missing.key")
+        read_key(tmp_path / "missing.key", "r1")
 
 
 def realtime_run(tmp_path: Path, forger: bool) -> tuple[dict, int]:

@@ -83,7 +83,7 @@ def spread_run(tmp_path: Path, scenario, run: str, link_rate: str | None = None)
         router = a.run(sys.executable, str(DEPLOY / "router.py"), "--listen", router_at, stdout=subprocess.DEVNULL)
         serve = [sys.executable, "-m", "ctm.services.serve"]
         common = [str(spec), "--run", run, "--connect", router_at, "--peer-timeout", "30",
-                  "--key-file", str(write_key_file(tmp_path))]
+                  "--key-file", str(write_key_file(tmp_path, run))]
         try:
             procs = {
                 "plant": a.run(*serve, "plant", *common, "--config", str(DEPLOY / "plant.json5"),

@@ -132,7 +132,7 @@ def test_outcomes_follow_the_closing_event_the_watchdog_and_the_thresholds() -> 
 def test_a_router_killed_mid_run_is_called_the_link_in_the_log_and_the_services_messages(tmp_path: Path) -> None:
     """Through a router, all three services lose their links at once: they say it is the link, and
     the recorder's log says so too; `ctm evaluate` calls the run aborted, with that reason."""
-    endpoint, key = f"tcp/127.0.0.1:{free_port()}", write_key_file(tmp_path)
+    endpoint, key = f"tcp/127.0.0.1:{free_port()}", write_key_file(tmp_path, "cut")
     router = subprocess.Popen([sys.executable, str(DEPLOY / "router.py"), "--listen", endpoint],
                               stdout=subprocess.DEVNULL)
     mcap = tmp_path / "cut.mcap"

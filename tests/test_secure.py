@@ -77,10 +77,11 @@ def refused(config: zenoh.Config) -> bool:
 
 
 def arm_as(root: Path, who: str, timeout: float) -> subprocess.Popen:
-    """`ctm arm` with `who`'s certificate, started now: the run lasts seconds, and two CLI starts,
+    """`ctm arm` with `who`'s certificate and the run's key, started now: the run lasts seconds, and two CLI starts,
     TLS handshakes and waits in a row could outlast it on a loaded machine."""
     return subprocess.Popen([sys.executable, "-m", "ctm.cli", "arm", RUN, "--config", str(root / f"{who}.json5"),
-                             "--timeout", f"{timeout:g}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--timeout", f"{timeout:g}", "--key-file", str(root / "run.key")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def forge_torques(session: zenoh.Session, first_seq: int) -> None:
@@ -98,7 +99,7 @@ def states_heard(session: zenoh.Session, seconds: float) -> int:
 def service_commands(root: Path, spec: Path, mcap: Path) -> dict[str, list[str]]:
     """`ctm serve` arguments of the three services, each with its certificate's config."""
     return {name: [name, str(spec), "--run", RUN, "--config", str(root / f"{name}.json5"),
-                   "--peer-timeout", "30", "--key-file", str(write_key_file(root)), *extra]
+                   "--peer-timeout", "30", "--key-file", str(write_key_file(root, RUN)), *extra]
             for name, extra in (("plant", ["--progress"]), ("controller", []), ("recorder", ["--out", str(mcap)]))}
 
 

@@ -17,12 +17,13 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 import pytest
 import zenoh
 
+from ctm.common.auth import seal, verify
 from ctm.common.keys import rearm_key, scenario_key
 from ctm.apps.inproc import run_inproc
 from ctm.common.messages import CODECS, Torque
@@ -87,13 +88,14 @@ def test_realtime_run_reports_round_trips_and_misses(tmp_path: Path) -> None:
 
 def test_malformed_messages_are_counted_and_reported_not_fatal(tmp_path: Path) -> None:
     scenario = load_scenario("paper-2link", ["duration=3"])
-    endpoint, run, key_file = f"tcp/127.0.0.1:{free_port()}", f"malformed-{time.time_ns()}", write_key_file(tmp_path)
+    endpoint, run = f"tcp/127.0.0.1:{free_port()}", f"malformed-{time.time_ns()}"
+    key_file = write_key_file(tmp_path, run)
     with ThreadPoolExecutor(1) as pool:
         future = pool.submit(run_distributed, scenario, tmp_path, progress=False, run_id=run, endpoint=endpoint,
                              key_file=key_file)
         # Join the run with its key (a buggy controller, say) and feed the plant and the controller
         # malformed messages.
-        with open_node("injector", run, "lockstep", zenoh_config(connect=[endpoint], env={}), read_key(key_file)) as node:
+        with open_node("injector", run, "lockstep", zenoh_config(connect=[endpoint], env={}), read_key(key_file, run)) as node:
             node.wait_for(["plant", "controller", "recorder"], 60.0)  # the recorder logs the rejections
             # An outsider (a controller written without ctm, say) gets the run's scenario from the plant.
             (reply,) = node.session.get(scenario_key(run, "plant"), timeout=10.0)
@@ -115,9 +117,9 @@ def test_malformed_messages_are_counted_and_reported_not_fatal(tmp_path: Path) -
     assert end["counts"]["rejected"] == 2
 
 
-def write_key_file(folder: Path) -> Path:
-    """A run key for services started by hand, as `ctm key` makes one."""
-    write_key(folder / "run.key")
+def write_key_file(folder: Path, run: str) -> Path:
+    """A key of run `run` for services started by hand, as `ctm key` makes one."""
+    write_key(folder / "run.key", run)
     return folder / "run.key"
 
 
@@ -125,7 +127,7 @@ def test_service_without_peers_exits_with_a_clear_message(tmp_path: Path) -> Non
     started = time.monotonic()
     out = subprocess.run([sys.executable, "-m", "ctm.cli", "serve", "controller", "paper-2link", "--run", "lonely",
                           "--peer-timeout", "1", "--connect", f"tcp/127.0.0.1:{free_port()}",
-                          "--key-file", str(write_key_file(tmp_path))],
+                          "--key-file", str(write_key_file(tmp_path, "lonely"))],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 1
     assert "no plant for run lonely within 1 s" in out.stderr
@@ -135,7 +137,7 @@ def test_service_without_peers_exits_with_a_clear_message(tmp_path: Path) -> Non
 def test_a_controller_given_another_scenario_is_refused_before_tick_0_naming_the_field(tmp_path: Path) -> None:
     """Services started by hand, the controller with another method: all three refuse to start the
     run, each naming the field and both values; nothing was run."""
-    endpoint, key = f"tcp/127.0.0.1:{free_port()}", write_key_file(tmp_path)
+    endpoint, key = f"tcp/127.0.0.1:{free_port()}", write_key_file(tmp_path, "two-minds")
     shared = ["paper-2link", "--run", "two-minds", "--key-file", str(key), "--peer-timeout", "30"]
     sets = {"plant": ["--listen", endpoint], "controller": ["--connect", endpoint, "--set", "control.method=OB"],
             "recorder": ["--connect", endpoint, "--out", str(tmp_path / "two-minds.mcap")]}
@@ -173,7 +175,7 @@ def started_run(tmp_path: Path, run: str, scenario, until_tick: int,
         spec = Path(scratch) / "scenario.json"
         spec.write_bytes(to_json(scenario))
         endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
-        services = Services(commands(spec, run, mcap, endpoint, 30.0, write_key_file(Path(scratch))), Path(scratch))
+        services = Services(commands(spec, run, mcap, endpoint, 30.0, write_key_file(tmp_path, run)), Path(scratch))
         try:
             deadline = time.monotonic() + 60
             while services.tick < until_tick and time.monotonic() < deadline and not services.failed():
@@ -259,7 +261,7 @@ def test_services_run_as_clients_of_a_router_with_the_deploy_configs(tmp_path: P
     router = subprocess.Popen([sys.executable, str(deploy / "router.py"), "--listen", endpoint],
                               stdout=subprocess.DEVNULL)
     mcap = tmp_path / "routed.mcap"
-    extra, key_file = {"recorder": ["--out", str(mcap)]}, write_key_file(tmp_path)
+    extra, key_file = {"recorder": ["--out", str(mcap)]}, write_key_file(tmp_path, "routed")
     try:
         clients = {name: subprocess.Popen([sys.executable, "-m", "ctm.services.serve", name, "paper-2link", "--run", "routed",
                                            "--set", "duration=0.5", "--config", str(deploy / f"{name}.json5"),
@@ -301,19 +303,49 @@ def test_a_hung_controller_trips_the_watchdog_into_the_safe_state_in_realtime(tm
     assert not np.allclose(trace.tau_applied[after], trace.tau[after])
 
 
-def test_ctm_arm_asks_until_the_plant_is_known_to_its_new_session() -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+def sealed_answer(key: bytes, body: dict, asked: list) -> Callable[[zenoh.Query], None]:
+    """A plant's answer to `ctm arm` as the wire contract has it: `body`, sealed with the query's
+    counter; the queries' origins go into `asked`."""
+    channel = rearm_key("late")
+
+    def answer(query: zenoh.Query) -> None:
+        origin = verify(key, channel, query.payload.to_bytes(), query.attachment.to_bytes())
+        asked.append(origin)
+        if origin is not None:
+            query.reply(channel, json.dumps(body).encode(),
+                        attachment=seal(key, channel, "plant", origin.counter, json.dumps(body).encode()))
+    return answer
+
+
+@pytest.mark.processes
+def test_ctm_arm_asks_until_the_plant_is_known_and_takes_only_its_sealed_answer(tmp_path: Path) -> None:
+    endpoint, key_file = f"tcp/127.0.0.1:{free_port()}", write_key_file(tmp_path, "late")
+    key, asked = read_key(key_file, "late"), []
+    arm = [sys.executable, "-m", "ctm.cli", "arm", "late", "--connect", endpoint, "--key-file", str(key_file)]
     with zenoh.open(zenoh_config(listen=[endpoint], env={})) as plant_side:
-        arm = subprocess.Popen([sys.executable, "-m", "ctm.cli", "arm", "late", "--connect", endpoint,
-                                "--timeout", "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        process = subprocess.Popen([*arm, "--timeout", "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 30
         while not list(plant_side.info.peers_zid()) and time.monotonic() < deadline:
             time.sleep(0.01)
         time.sleep(0.5)  # its first get has found no queryable by now: a single get would have failed
-        answer = plant_side.declare_queryable(rearm_key("late"), lambda query: query.reply(query.key_expr, "re-armed"))
-        out, err = arm.communicate(timeout=60)
+        # A stranger answers first, without the key: its "re-armed" is not taken.
+        stranger = plant_side.declare_queryable(rearm_key("late"), lambda query: query.reply(
+            query.key_expr, json.dumps({"rearmed": True, "tick": 0, "detail": "re-armed at tick 0"}).encode()))
+        answer = plant_side.declare_queryable(rearm_key("late"), sealed_answer(
+            key, {"rearmed": True, "tick": 1234, "detail": "re-armed at tick 1234"}, asked))
+        out, err = process.communicate(timeout=60)
+        answer.undeclare(), stranger.undeclare()
+        # Nothing to re-arm, and a key file of another run: said so, exit 1 and 2.
+        answer = plant_side.declare_queryable(rearm_key("late"), sealed_answer(
+            key, {"rearmed": False, "tick": 99, "detail": "the run is over (ended at tick 99)"}, asked))
+        over = subprocess.run([*arm, "--timeout", "30"], capture_output=True, text=True, timeout=60)
         answer.undeclare()
-    assert arm.returncode == 0 and "late: re-armed" in out, err
+    assert process.returncode == 0 and out == "late: re-armed at tick 1234\n", err
+    assert over.returncode == 1 and "late: not re-armed: the run is over (ended at tick 99)" in over.stderr
+    assert asked and all(origin is not None and origin.sender == "arm" for origin in asked)
+    other = subprocess.run([sys.executable, "-m", "ctm.cli", "arm", "late", "--key-file",
+                            str(write_key_file(tmp_path / "other", "other"))], capture_output=True, text=True, timeout=60)
+    assert other.returncode == 2 and "is the key of run other, not of run late" in other.stderr
 
 
 def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state_and_the_controller_resumes_bumpless(
@@ -324,19 +356,27 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state_and_the_controlle
     scenario = load_scenario("paper-2link", ["duration=20", "clock.mode=realtime", *PATIENT_WATCHDOG])
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     # A timeout longer than the run's: an answer ends the wait at once, and there must be one.
-    arm = [sys.executable, "-m", "ctm.cli", "arm", "rearmed", "--connect", endpoint, "--timeout", "20"]
+    arm = [sys.executable, "-m", "ctm.cli", "arm", "rearmed", "--connect", endpoint, "--timeout", "20",
+           "--key-file", str(tmp_path / "run.key")]
     with started_run(tmp_path, "rearmed", scenario, 2500, endpoint) as (services, mcap):
         policies = {name: os.sched_getscheduler(proc.pid) for name, proc in services.procs.items()}
         nothing = subprocess.run(arm, capture_output=True, text=True, timeout=60)
         assert nothing.returncode == 1 and "not in the safe state" in nothing.stderr
         stopped_at = services.tick  # the reference has settled (its quintic lasts 2 s)
         stop_controller_for(services, 0.5)
+        # A stranger with a key of its own (made for this run id) is refused; the plant stays safe.
+        forged = [*arm[:-1], str(write_key_file(tmp_path / "stranger", "rearmed"))]
+        refused = subprocess.run(forged, capture_output=True, text=True, timeout=60)
+        assert refused.returncode == 1 and "none sealed with the key in" in refused.stderr, refused.stderr
         armed = subprocess.run(arm, capture_output=True, text=True, timeout=60)
         assert armed.returncode == 0 and "re-armed at tick" in armed.stdout, armed.stderr
         assert_all_end_cleanly(services)
     log = read_log(mcap)
     kinds = [e["kind"] for e in log.events if e["source"] == "plant"]
-    assert kinds.index("watchdog") < kinds.index("rearmed")
+    assert kinds.index("watchdog") < kinds.index("refused") < kinds.index("rearmed")
+    rearmed_event = next(e for e in log.events if e["kind"] == "rearmed")
+    said = armed.stdout.split(": ", 1)[1].strip()  # "re-armed at tick K": the tick of the Event
+    assert rearmed_event["detail"].startswith(f"{said}, asked by ") and "(ctm arm, pid" in rearmed_event["detail"]
     # Back under control: from the next tick on, each Torque that arrives in time (its round trip
     # was measured) is applied, held by one tick, through the gateway's torque and rate clamps,
     # which shape the catch-up from the safe torque (up to ~0.8 s seen). A late one is held by
@@ -385,7 +425,7 @@ def test_a_service_refused_a_realtime_priority_says_so_and_carries_on(tmp_path: 
     the service's ordinary work (here: waiting for a plant that never comes)."""
     out = subprocess.run(["setpriv", "--bounding-set=-sys_nice", sys.executable, "-m", "ctm.services.serve", "controller",
                           "paper-2link", "--set", "clock.mode=realtime", "--run", "humble", "--peer-timeout", "1",
-                          "--connect", f"tcp/127.0.0.1:{free_port()}", "--key-file", str(write_key_file(tmp_path))],
+                          "--connect", f"tcp/127.0.0.1:{free_port()}", "--key-file", str(write_key_file(tmp_path, "humble"))],
                          capture_output=True, text=True, timeout=60)
     assert "controller: SCHED_FIFO refused (Operation not permitted)" in out.stderr
     assert out.returncode == 1 and "no plant for run humble within 1 s" in out.stderr

@@ -102,30 +102,87 @@ def pair(stack: ExitStack, run: str, peer: str = "controller", key: bytes | None
     return plant, other, endpoint
 
 
-def carried(peer_key: bytes | None | str) -> tuple[str, bytes, int, bool]:
-    """What a plant's node makes of a Torque sent by a controller's node holding `peer_key`."""
+def carried(peer_key: bytes | None | str) -> tuple[tuple[str, bytes, int, object], dict[str, str]]:
+    """What a plant's node makes of a Torque sent by a controller's node holding `peer_key`, and
+    which tokens it refused (a controller without the run's key never becomes its peer, so it sends
+    until something arrives)."""
     with ExitStack() as stack:
         plant, controller, _ = pair(stack, "t-carry", key=peer_key)
         plant.subscribe(plant.keys["torque"])
         plant.announce()
         torques = controller.publisher("torque")
         controller.announce()
-        plant.wait_for(["controller"], 5.0)
-        controller.wait_for(["plant"], 5.0)
-        torques.put(CODECS["torque"].encode(Torque(seq=7, t=0.007, tau=[0.5])))
-        return plant.next(5.0)
+        if peer_key == "same":
+            plant.wait_for(["controller"], 5.0)
+            controller.wait_for(["plant"], 5.0)
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            torques.put(CODECS["torque"].encode(Torque(seq=7, t=0.007, tau=[0.5])))
+            if (item := plant.next(0.2)) is not None:
+                break
+        while "controller" not in plant.refused and peer_key != "same" and time.monotonic() < deadline:
+            plant.next(0.1)
+        return item, plant.refused
 
 
 def test_nodes_find_each_other_and_carry_authenticated_messages() -> None:
-    kind, payload, received, authentic = carried("same")
-    assert kind == "torque" and CODECS["torque"].decode(payload).tau == [0.5] and authentic
-    assert received <= time.perf_counter_ns()
+    (kind, payload, received, origin), refused = carried("same")
+    assert kind == "torque" and CODECS["torque"].decode(payload).tau == [0.5] and origin == ("controller", 0)
+    assert received <= time.perf_counter_ns() and not refused
 
 
 @pytest.mark.parametrize("peer_key", [None, b"\x01" * 32], ids=["no key", "another key"])
 def test_a_message_without_the_runs_authenticator_is_marked_as_such(peer_key: bytes | None) -> None:
-    kind, payload, _, authentic = carried(peer_key)
-    assert kind == "torque" and CODECS["torque"].decode(payload).tau == [0.5] and not authentic
+    (kind, payload, _, origin), refused = carried(peer_key)
+    assert kind == "torque" and CODECS["torque"].decode(payload).tau == [0.5] and origin is None
+    # Its token never counted, and the refusal names the key.
+    assert "does the controller hold this run's key?" in refused["controller"]
+
+
+def test_a_replayed_message_never_reaches_the_service_and_is_counted() -> None:
+    with ExitStack() as stack:
+        plant, controller, endpoint = pair(stack, "t-replay")
+        plant.subscribe(plant.keys["torque"])
+        captured = []
+        replayer = stack.enter_context(zenoh.open(zenoh_config(connect=[endpoint], env={})))
+        replayer.declare_subscriber("ctm/t-replay/torque", lambda sample: captured.append(
+            (sample.payload.to_bytes(), sample.attachment.to_bytes())))
+        plant.announce(), controller.announce()
+        plant.wait_for(["controller"], 5.0)
+        torques = controller.publisher("torque")
+        deadline = time.monotonic() + 10.0
+        while not captured and time.monotonic() < deadline:
+            torques.put(CODECS["torque"].encode(Torque(seq=0, t=0.0, tau=[0.5])))
+            time.sleep(0.05)
+        payload, attachment = captured[-1]
+        for _ in range(3):  # the capture re-sent unchanged, and on another channel
+            replayer.put("ctm/t-replay/torque", payload, attachment=attachment)
+        replayer.put("ctm/t-replay/state", payload, attachment=attachment)
+        torques.put(CODECS["torque"].encode(Torque(seq=1, t=0.001, tau=[0.5])))
+        seqs = []
+        while (item := plant.next(1.0)) is not None:
+            seqs.append(CODECS["torque"].decode(item[1]).seq)
+            if seqs[-1] == 1:
+                break
+        assert seqs.count(1) == 1 and plant.replayed["torque"] == 3
+        assert len(seqs) == len(set(zip(seqs, range(len(seqs)))))  # every one once: the sent ones, never a replay
+
+
+def test_a_strangers_tokens_never_count_and_their_going_ends_nothing() -> None:
+    with ExitStack() as stack:
+        plant, controller, endpoint = pair(stack, "t-stranger")
+        stranger = stack.enter_context(zenoh.open(zenoh_config(connect=[endpoint], env={})))
+        fake = stranger.liveliness().declare_token(token_key("controller", "t-stranger", "none", "0123456789ab"))
+        with pytest.raises(PeerError, match="no controller for run t-stranger within 2 s: a controller's token was "
+                                            "ignored: its holder did not answer the handshake"):
+            plant.wait_for(["controller"], 2.0)
+        controller.announce()
+        plant.wait_for(["controller"], 5.0)
+        plant.required = frozenset({"controller"})
+        fake.undeclare()
+        twin = stranger.liveliness().declare_token(controller.token)  # the controller's very token, held by a stranger
+        twin.undeclare()
+        assert plant.next(1.0) is None and plant.peers >= {"controller"}
 
 
 def test_missing_peer_is_named_after_the_timeout() -> None:
@@ -139,7 +196,8 @@ def test_missing_peer_is_named_after_the_timeout() -> None:
 def test_peer_with_another_schema_is_refused_by_name() -> None:
     with ExitStack() as stack:
         plant, controller, _ = pair(stack, "t-schema")
-        controller.session.liveliness().declare_token(token_key("controller", "t-schema", "none", "0123456789ab"))
+        controller.token = token_key("controller", "t-schema", "none", "0123456789ab")  # built from other messages
+        controller.announce()
         with pytest.raises(PeerError, match=f"speaks message schema 0123456789ab, this plant speaks {SCHEMA_HASH}"):
             plant.wait_for(["controller"], 5.0)
 

@@ -185,7 +185,7 @@ class Agent:
         spec = folder / f"{request.service}.json"
         spec.write_bytes(request.scenario)
         key_file = folder / "run.key"
-        write_key(key_file, request.key)
+        write_key(key_file, request.run, request.key)
         argv = serve_command(request.service, spec, request.run, request.peer_timeout, key_file,
                              self.transport.args(request.service), folder / f"{request.run}.mcap",
                              rt_priority=request.rt_priority)

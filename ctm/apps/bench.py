@@ -116,13 +116,14 @@ def bare_plant_calls(drive: Drive) -> Callable[[], int]:
 
 
 def authentication_cost(rounds: int = 20000) -> dict:
-    """Tagging one 130-byte message and checking it, as every message of a run is [µs]."""
-    from ctm.common.auth import authentic, new_key, tag
+    """Sealing one 130-byte message and checking it, as every message of a run is [µs]."""
+    from ctm.common.auth import Sealer, new_key, verify
 
-    key, payload = new_key(), bytes(130)
+    key, payload, channel = new_key(), bytes(130), "ctm/bench/state"
+    sealer = Sealer(key, channel, "plant")
     started = time.perf_counter_ns()
     for _ in range(rounds):
-        authentic(key, payload, tag(key, payload))
+        verify(key, channel, payload, sealer.seal(payload))
     return {"tag_and_check": (time.perf_counter_ns() - started) / rounds / 1e3}
 
 

@@ -272,7 +272,7 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
         spec.write_bytes(to_json(scenario))
         if key_file is None:
             key_file = Path(scratch) / "run.key"
-            write_key(key_file)
+            write_key(key_file, run_id)
         argv = commands(spec, run_id, mcap, endpoint, peer_timeout, key_file, live, rt_priority)
         services, failed, caught = supervised(lambda: Services(argv, Path(scratch)), run_id, scenario.steps, progress)
         report = failure_report(services, failed) if services else ""

@@ -17,8 +17,6 @@ from __future__ import annotations
 import re
 from typing import NamedTuple
 
-from ctm.common.messages import MESSAGES, SCHEMA_HASH
-
 ROOT = "ctm"
 ALIVE = "alive"
 AGENT = "agent"
@@ -46,6 +44,8 @@ def check_agent_name(name: str) -> str:
 
 
 def data_key(run: str, kind: str) -> str:
+    from ctm.common.messages import MESSAGES  # here: `ctm arm` needs keys, not the messages' schemas
+
     if kind not in MESSAGES:
         raise KeyExprError(f"unknown message kind {kind!r}: one of {', '.join(MESSAGES)}")
     return f"{ROOT}/{check_run_id(run)}/{kind}"
@@ -53,6 +53,8 @@ def data_key(run: str, kind: str) -> str:
 
 def data_keys(run: str) -> dict[str, str]:
     """kind → key, for every message kind of the run."""
+    from ctm.common.messages import MESSAGES
+
     return {kind: data_key(run, kind) for kind in MESSAGES}
 
 
@@ -80,7 +82,12 @@ class Token(NamedTuple):
     scenario_hash: str
 
 
-def token_key(service: str, run: str, scenario_hash: str, schema_hash: str = SCHEMA_HASH) -> str:
+def token_key(service: str, run: str, scenario_hash: str, schema_hash: str | None = None) -> str:
+    """The token of `service` (schema hash: default this ctm's)."""
+    if schema_hash is None:
+        from ctm.common.messages import SCHEMA_HASH
+
+        schema_hash = SCHEMA_HASH
     return f"{ROOT}/{ALIVE}/{service}/{check_run_id(run)}/{schema_hash}/{scenario_hash}"
 
 

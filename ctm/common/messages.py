@@ -89,6 +89,7 @@ class Counts(msgspec.Struct, frozen=True, kw_only=True):
     max_consecutive_misses: int = 0  # the longest streak of them
     rejected: int = 0  # Torques refused: undecodable, wrong length, non-finite, wrong seq
     forged: int = 0  # Torques without the run's authenticator (common/auth.py), never applied
+    replayed: int = 0  # Torques already received (their seal's counter not newer), dropped
     clamped: int = 0  # Torques applied within the torque or rate limits instead of as sent
     watchdog: int = 0  # times the watchdog put the drive in its safe state
     rearmed: int = 0  # times `ctm arm` took it out again

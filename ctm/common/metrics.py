@@ -29,8 +29,8 @@ def rms(x: np.ndarray) -> list[float]:
     return np.sqrt(np.mean(x**2, axis=0)).tolist()
 
 
-GATEWAY_COUNTS = ("missed", "max_consecutive_misses", "rejected", "forged", "clamped", "watchdog", "rearmed", "late",
-                  "overrun")
+GATEWAY_COUNTS = ("missed", "max_consecutive_misses", "rejected", "forged", "replayed", "clamped", "watchdog",
+                  "rearmed", "late", "overrun")
 
 
 def gateway_counts(trace: Trace) -> dict[str, int]:

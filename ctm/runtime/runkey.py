@@ -1,8 +1,8 @@
 """The run's secret key on disk: what the launcher gives its services, what `ctm key` makes.
 
-A key file is the key in hex on one line, readable by its owner only. Every service of a run
-(plant, controller, recorder) needs the same one: it authenticates what they send each other
-(common/auth.py).
+A key file is the key in hex and the run id it is for, on one line, readable by its owner only.
+Every service of a run (plant, controller, recorder) needs the same one: it authenticates what
+they send each other (common/auth.py). A service of another run refuses the file by name.
 """
 
 from __future__ import annotations
@@ -13,20 +13,20 @@ from pathlib import Path
 from ctm.common.auth import RunKeyError, key_text, new_key, parse_key
 
 
-def write_key(path: Path, key: bytes | None = None) -> bytes:
-    """`key` (default: a new one), written to `path` (mode 0600); returns it."""
+def write_key(path: Path, run: str, key: bytes | None = None) -> bytes:
+    """`key` (default: a new one) for run `run`, written to `path` (mode 0600); returns it."""
     key = new_key() if key is None else key
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
-        f.write(key_text(key))
+        f.write(key_text(key, run))
     return key
 
 
-def read_key(path: Path) -> bytes:
-    """The key in `path`, or a RunKeyError naming the file and what is wrong."""
+def read_key(path: Path, run: str) -> bytes:
+    """The key of run `run` in `path`, or a RunKeyError naming the file and what is wrong."""
     try:
-        return parse_key(Path(path).read_text(), str(path))
+        return parse_key(Path(path).read_text(), str(path), run)
     except OSError as err:
         raise RunKeyError(f"--key-file {path}: {err.strerror or err}") from None

@@ -1,66 +1,53 @@
 """Zenoh for every ctm service: the one place that builds configs, and the service's node.
 
-Config: a JSON5 file (`--config`, else the file named by `ZENOH_CONFIG`) or the embedded default,
-with `--connect` / `--listen` endpoints laid over it. The embedded default is a peer on loopback
-with multicast scouting off and an OS-chosen listening port, so a local run needs no router and
-two runs on one machine never fight over a port: the launcher gives the plant a free port to
-listen on, the others connect to it, and gossip through the plant completes the mesh (in peer
-mode a peer does not forward for others, so every pair needs its own link).
+Config: built in ctm/runtime/zconfig.py (re-exported here).
 
-Node: a service's session. Zenoh callbacks only push `(kind, payload, receive time, authentic)`
+Node: a service's session. Zenoh callbacks only push `(kind, payload, receive time, origin)`
 into one queue; the service's own loop takes them out and does every put, so no Zenoh call ever
 runs inside a callback. With the run's key (common/auth.py) every message the node publishes
-carries its authenticator as the Zenoh attachment, and every message it receives is marked
-authentic or not. Liveliness tokens of the run's services arrive in the same queue and keep
-`peers` up to date; a peer with another schema hash, a required peer that goes away, or SIGTERM
-ends the service's loop with an exception that carries the message to print.
+carries its seal as the Zenoh attachment, and every message it receives has the Origin its seal
+proves, or None (a forgery); one not newer than the newest from its sender on its channel (a
+replay) never reaches the service: the node drops it, counts it in `replayed` and says so once
+per channel in an Event. Liveliness tokens of the run's services arrive in the same queue; a token
+counts only once its holder has proven the run's key (the handshake: a query on its scenario
+queryable with a random nonce, whose reply comes sealed with the nonce by the token's key), and
+then keeps `peers` up to date. A token that proves nothing is ignored and said so; a proven peer
+with another schema hash, a required peer that goes away, or SIGTERM ends the service's loop with
+an exception that carries the message to print.
 """
 
 from __future__ import annotations
 
 import gc
-import json
 import math
-import os
 import queue
 import sys
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from contextlib import contextmanager
-from pathlib import Path
-from typing import Callable, Iterator, Mapping, Sequence
+from typing import Callable, Iterator, Sequence
 
 import msgspec
 import zenoh
 
-from ctm.common.auth import authentic, tag
+from ctm.common.auth import COUNTER_BYTES, Freshness, Origin, Sealer, new_nonce, seal, verify
 from ctm.common.keys import data_keys, parse_token, scenario_key, token_key, tokens_of_run
 from ctm.common.messages import CODECS, SCHEMA_HASH, Event
 from ctm.common.scenario import Scenario, ScenarioMismatch, differences, from_json, scenario_hash, to_json
 from ctm.runtime.signals import on_stop_signals
+from ctm.runtime.zconfig import EMBEDDED, zenoh_config  # noqa: F401  (the services' one way to a config)
 
-EMBEDDED: dict = {
-    "mode": "peer",
-    "scouting": {"multicast": {"enabled": False}},  # gossip stays on: it completes the mesh
-    "transport": {"link": {"tx": {
-        "lease": 1000,  # a hung peer's token goes within about a second
-        # Express messages are a batch each; two per queue (the default) overflow whenever the
-        # sending thread is descheduled for a millisecond, and realtime then drops. 16 batches
-        # ride out a 16 ms stall; only a link that stays congested drops.
-        "queue": {"size": {"real_time": 16, "data": 16}},
-    }}},
-    "listen": {"endpoints": ["tcp/127.0.0.1:0"]},
-    "connect": {
-        "endpoints": [],
-        # Services start together and the plant listens only after its imports: retry soon.
-        "retry": {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 1.5},
-    },
-}
 ALIVE = "alive"  # inbox tag of a liveliness change, beside the message kinds
 QUERY = "query"  # inbox tag of a query to one of the node's queryables: (QUERY, query, its key expression)
+PROOF = "proof"  # inbox tag of a handshake reply: (PROOF, token key, nonce, payload, attachment)
+UNPROVEN = "unproven"  # inbox tag of a handshake's end: (UNPROVEN, token key)
+UNSIGNED = Origin("", -1)  # what a node without a key takes every message to come from
 POLL_S = 0.2  # how often a blocked loop looks at the stop flag
 SCENARIO_TIMEOUT_S = 5.0  # how long to wait for a peer to say which scenario it runs
+# A token can arrive a moment before its holder's queryable is known here: a handshake that found
+# no queryable at all is asked again, this often and this far apart, before the token is ignored.
+HANDSHAKE_TRIES, HANDSHAKE_RETRY_S = 10, 0.1
 MISMATCH_LINGER_S = 2.0  # how long a service that refused a peer's scenario still answers what its own is
 LINK_SETTLE_S = 0.05  # how long a node that saw a peer go looks whether its links went too
 
@@ -71,19 +58,6 @@ class PeerError(RuntimeError):
 
 class Stopped(Exception):
     """SIGTERM or SIGINT arrived; the service winds down cleanly."""
-
-
-def zenoh_config(connect: Sequence[str] = (), listen: Sequence[str] = (), file: Path | None = None,
-                 env: Mapping[str, str] = os.environ) -> zenoh.Config:
-    # Zenoh's low-latency transport (no priority queues or batching) was tried for lockstep: +50 %
-    # bare round trips, but with it a third of local runs' peers never found each other.
-    source = file or env.get("ZENOH_CONFIG")
-    config = zenoh.Config.from_file(str(source)) if source else zenoh.Config.from_json5(json.dumps(EMBEDDED))
-    if connect:
-        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen:
-        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    return config
 
 
 def publisher_options(kind: str, mode: str) -> dict:
@@ -99,17 +73,17 @@ def publisher_options(kind: str, mode: str) -> dict:
     return {"congestion_control": zenoh.CongestionControl.DROP}
 
 
-Received = tuple[str, bytes, int, bool]  # (message kind, payload, perf_counter_ns at receipt, authentic)
+Received = tuple[str, bytes, int, Origin | None]  # (message kind, payload, perf_counter_ns at receipt, origin)
 
 
 class Signed:
-    """A publisher whose every payload carries its authenticator (none without a key)."""
+    """A publisher whose every payload carries its seal (none without a key)."""
 
-    def __init__(self, publisher: zenoh.Publisher, key: bytes | None) -> None:
-        self.publisher, self.key = publisher, key
+    def __init__(self, publisher: zenoh.Publisher, sealer: Sealer | None) -> None:
+        self.publisher, self.sealer = publisher, sealer
 
     def put(self, payload: bytes) -> None:
-        self.publisher.put(payload, attachment=None if self.key is None else tag(self.key, payload))
+        self.publisher.put(payload, attachment=None if self.sealer is None else self.sealer.seal(payload))
 
 
 class Node:
@@ -127,6 +101,15 @@ class Node:
         self._kind_of = {key: kind for kind, key in self.keys.items()}
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.peers: set[str] = set()
+        self.token = token_key(service, run, "none" if scenario is None else scenario_hash(scenario))
+        self._proving: dict[str, int] = {}  # token key → the nonce its handshake asks to be sealed with
+        self._proven: set[str] = set()  # token keys whose holders proved the run's key
+        self._answered: set[str] = set()  # tokens being proven whose handshake had a reply (right or wrong)
+        self._tries: Counter[str] = Counter()  # token key → handshakes sent
+        self._retries: deque[tuple[float, str]] = deque()  # (when, token key) of handshakes to ask again
+        self.refused: dict[str, str] = {}  # service → why its token (the last refused) did not count
+        self.freshness = Freshness()
+        self.replayed: Counter[str] = Counter()  # message kind → replays dropped
         self.routed = False  # the run's services reach this one through a router
         self.required: frozenset[str] = frozenset()
         self.stopping = False
@@ -135,16 +118,16 @@ class Node:
         self._answering: list[threading.Thread] = []
         self._declared = [session.liveliness().declare_subscriber(tokens_of_run(run), self._on_token, history=True)]
         self._events = self.publisher("event")
-        if scenario is not None:
-            self._serve_constant(scenario_key(run, service), to_json(scenario))
+        # Every node answers the handshake; a tool outside the experiment (no scenario) with `null`.
+        self._serve_scenario(scenario_key(run, service), b"null" if scenario is None else to_json(scenario))
 
     # Callbacks: no Zenoh calls here, only the queue.
     def _on_sample(self, sample: zenoh.Sample) -> None:
         received = time.perf_counter_ns()
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         attachment = None if sample.attachment is None else sample.attachment.to_bytes()
-        ok = self.key is None or authentic(self.key, payload, attachment)
-        self.inbox.put((self._kind_of.get(key, key), payload, received, ok))
+        origin = UNSIGNED if self.key is None else verify(self.key, key, payload, attachment)
+        self.inbox.put((self._kind_of.get(key, key), payload, received, origin))
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         self.inbox.put((ALIVE, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
@@ -160,16 +143,20 @@ class Node:
         self._declared.append(self.session.declare_queryable(
             key_expr, lambda query: self.inbox.put((QUERY, query, key_expr))))
 
-    def _serve_constant(self, key_expr: str, payload: bytes) -> None:
-        """Answer every query on `key_expr` with `payload`, from a thread of its own: two services
-        that ask each other at once (each from its loop) must not wait for each other's loop."""
+    def _serve_scenario(self, key_expr: str, payload: bytes) -> None:
+        """Answer every query on `key_expr` with `payload`, sealed by this node's token key with the
+        query's nonce (its 8-byte payload; 0 without), from a thread of its own: two services that
+        ask each other at once (each from its loop) must not wait for each other's loop."""
         queryable = self.session.declare_queryable(key_expr)
         self._declared.append(queryable)
 
         def answer() -> None:
             for query in queryable:  # ends when the queryable goes with the session
                 with query:
-                    query.reply(query.key_expr, payload)
+                    asked = b"" if query.payload is None else query.payload.to_bytes()
+                    nonce = int.from_bytes(asked, "big") if len(asked) == COUNTER_BYTES else 0
+                    sealed = None if self.key is None else seal(self.key, key_expr, self.token, nonce, payload)
+                    query.reply(key_expr, payload, attachment=sealed)
 
         thread = threading.Thread(target=answer, daemon=True, name=f"answers {key_expr}")
         thread.start()
@@ -182,12 +169,24 @@ class Node:
             thread.join(timeout)
 
     def publisher(self, kind: str) -> Signed:
-        return Signed(self.session.declare_publisher(self.keys[kind], **publisher_options(kind, self.mode)), self.key)
+        sealer = None if self.key is None else Sealer(self.key, self.keys[kind], self.service)
+        return Signed(self.session.declare_publisher(self.keys[kind], **publisher_options(kind, self.mode)), sealer)
+
+    def verify_query(self, query: zenoh.Query, channel: str) -> Origin | None:
+        """Who sealed `query` to `channel` (UNSIGNED without a key), or None: not the run's key."""
+        if self.key is None:
+            return UNSIGNED
+        payload = b"" if query.payload is None else query.payload.to_bytes()
+        return verify(self.key, channel, payload, None if query.attachment is None else query.attachment.to_bytes())
+
+    def reply(self, query: zenoh.Query, channel: str, payload: bytes, counter: int) -> None:
+        """Answer `query` on `channel`, sealed by this service with the query's `counter`."""
+        sealed = None if self.key is None else seal(self.key, channel, self.service, counter, payload)
+        query.reply(channel, payload, attachment=sealed)
 
     def announce(self) -> None:
         """Declare this service alive, once its subscribers exist."""
-        token = token_key(self.service, self.run, "none" if self.scenario is None else scenario_hash(self.scenario))
-        self._declared.append(self.session.liveliness().declare_token(token))
+        self._declared.append(self.session.liveliness().declare_token(self.token))
 
     def event(self, t: float, kind: str, detail: str = "", seq: int = -1, **fields: object) -> None:
         """Publish an Event of this service (`fields`: its other fields, such as `counts`)."""
@@ -195,31 +194,100 @@ class Node:
         self._events.put(CODECS["event"].encode(message))
 
     def _on_liveliness(self, key: str, present: bool) -> None:
-        service, _, schema, scenario = parse_token(key)
-        if present and schema != SCHEMA_HASH:
-            raise PeerError(f"the {service} of run {self.run} speaks message schema {schema}, this {self.service} "
-                            f"speaks {SCHEMA_HASH}: run the same ctm version on both sides")
-        if present and self.scenario is not None and scenario not in ("none", scenario_hash(self.scenario)):
-            if not self.required:  # before tick 0: refuse to start a run of two experiments
-                raise ScenarioMismatch(self._mismatch(service, scenario))
-            print(f"{self.service}: ignored a {service} of run {self.run} with another scenario ({scenario})",
-                  file=sys.stderr)
-            return
+        """A token came or went: one that comes is asked to prove the run's key before it counts."""
+        service = parse_token(key).service
         if present:
-            self.peers.add(service)
-            self.routed = self.routed or bool(list(self.session.info.routers_zid()))
+            if key not in self._proven and key not in self._proving:
+                self._handshake(key, service)
+            return
+        self._proving.pop(key, None)
+        self._tries.pop(key, None)
+        if key not in self._proven:
+            return  # a stranger's token went: it never counted
+        self._proven.discard(key)
+        if any(parse_token(other).service == service for other in self._proven):
             return
         self.peers.discard(service)
         if service in self.required:
             raise PeerError(self._departure(service))
 
-    def _mismatch(self, service: str, theirs: str) -> str:
-        """The first fields in which `service`'s scenario differs from this one's, and both values."""
-        replies = [r for r in self.session.get(scenario_key(self.run, service), timeout=SCENARIO_TIMEOUT_S) if r.ok]
+    def _handshake(self, key: str, service: str) -> None:
+        """Ask the holder of token `key` to seal its scenario with a new nonce."""
+        nonce = new_nonce()
+        self._proving[key] = nonce
+        self._tries[key] += 1
+        self.session.get(
+            scenario_key(self.run, service), payload=nonce.to_bytes(COUNTER_BYTES, "big"),
+            target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE, timeout=SCENARIO_TIMEOUT_S,
+            handler=zenoh.handlers.Callback(lambda reply: self._on_proof(key, nonce, reply),
+                                            lambda: self.inbox.put((UNPROVEN, key, nonce))))
+
+    def _on_proof(self, key: str, nonce: int, reply: zenoh.Reply) -> None:
+        """A handshake reply (a callback: only the queue)."""
+        if reply.ok is not None:
+            attachment = None if reply.ok.attachment is None else reply.ok.attachment.to_bytes()
+            self.inbox.put((PROOF, key, nonce, reply.ok.payload.to_bytes(), attachment))
+
+    def _proof(self, key: str, nonce: int, payload: bytes, attachment: bytes | None) -> None:
+        """A reply to the handshake of token `key`: if sealed by that token's key with its nonce, the
+        peer counts, once its schema and scenario are this service's."""
+        service, _, schema, theirs = parse_token(key)
+        if self._proving.get(key) != nonce:
+            return  # already proven, or its token went meanwhile
+        if self.key is not None:
+            origin = verify(self.key, scenario_key(self.run, service), payload, attachment)
+            if origin is None:
+                self._answered.add(key)  # someone without the run's key answered
+                return
+            if origin != Origin(key, nonce):
+                return  # another holder of the key (the service's own token is not this one)
+        del self._proving[key]
+        self._answered.discard(key)
+        if schema != SCHEMA_HASH:
+            raise PeerError(f"the {service} of run {self.run} speaks message schema {schema}, this {self.service} "
+                            f"speaks {SCHEMA_HASH}: run the same ctm version on both sides")
+        if self.scenario is not None and theirs not in ("none", scenario_hash(self.scenario)):
+            if not self.required:  # before tick 0: refuse to start a run of two experiments
+                raise ScenarioMismatch(self._mismatch(service, payload))
+            print(f"{self.service}: ignored a {service} of run {self.run} with another scenario ({theirs})",
+                  file=sys.stderr)
+            return
+        self._proven.add(key)
+        self.peers.add(service)
+        self.routed = self.routed or bool(list(self.session.info.routers_zid()))
+
+    def _unproven(self, key: str, nonce: int) -> None:
+        """The handshake of token `key` is over without a proof: asked again if nothing answered at
+        all (the holder's queryable may not be known here yet), else the token is ignored, said so."""
+        if self._proving.get(key) != nonce:
+            return  # proven, or its token went
+        answered = key in self._answered
+        if not answered and self._tries[key] < HANDSHAKE_TRIES:
+            self._retries.append((time.monotonic() + HANDSHAKE_RETRY_S, key))
+            return
+        del self._proving[key]
+        self._answered.discard(key)
+        service = parse_token(key).service
+        why = (f"its handshake reply fails its authenticator: does the {service} hold this run's key?" if answered
+               else "its holder did not answer the handshake with the run's key (a stranger?)")
+        self.refused[service] = why
+        message = f"ignored the {service} token {key} of run {self.run}: {why}"
+        print(f"{self.service}: {message}", file=sys.stderr, flush=True)
+        self.event(0.0, "ignored", message)
+
+    def _retry_handshakes(self) -> None:
+        while self._retries and self._retries[0][0] <= time.monotonic():
+            _, key = self._retries.popleft()
+            if key in self._proving:
+                self._handshake(key, parse_token(key).service)
+
+    def _mismatch(self, service: str, theirs: bytes) -> str:
+        """The first fields in which `service`'s scenario (its JSON) differs from this one's, and both values."""
         head = f"the {service} of run {self.run} runs another scenario"
-        if not replies:
-            return f"{head} (hash {theirs}, here {scenario_hash(self.scenario)}); it did not say which"
-        found = differences(self.scenario, from_json(replies[0].ok.payload.to_bytes()))
+        try:
+            found = differences(self.scenario, from_json(theirs))
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            return f"{head} (here {scenario_hash(self.scenario)}); it did not say which"
         listed = "; ".join(f"{path}: {ours!r} here, {other!r} in the {service}" for path, ours, other in found[:3])
         more = f"; and {len(found) - 3} more" if len(found) > 3 else ""
         return f"{head}: {listed}{more}. Start every service of a run with the same scenario"
@@ -245,6 +313,8 @@ class Node:
         the time is up, or a liveliness change or a query was handled, so the caller looks again."""
         if self.stopping:
             raise Stopped()
+        if self._retries:
+            self._retry_handshakes()
         left = POLL_S if deadline is None else min(POLL_S, deadline - time.monotonic())
         try:
             item = self.inbox.get(timeout=left) if left > 0 else self.inbox.get_nowait()
@@ -253,11 +323,33 @@ class Node:
         if item[0] == ALIVE:
             self._on_liveliness(item[1], item[2])
             return None
+        if item[0] == PROOF:
+            self._proof(*item[1:])
+            return None
+        if item[0] == UNPROVEN:
+            self._unproven(item[1], item[2])
+            return None
         if item[0] == QUERY:
             with item[1] as query:
                 self._handlers[item[2]](query)
             return None
-        return item
+        return item if self._admitted(item) else None
+
+    def _admitted(self, item: Received) -> bool:
+        """Whether a data message reaches the service: a forgery does (the service counts it), a
+        replay does not (counted here, said once per channel)."""
+        kind, origin = item[0], item[3]
+        if origin is None or origin is UNSIGNED or self.freshness.fresh(kind, origin):
+            return True
+        self.replayed[kind] += 1
+        if self.replayed[kind] == 1:
+            self.event(0.0, "replayed", f"a {kind} of the {origin.sender} already received (its message "
+                                        f"{origin.counter}): dropped (any more are counted)")
+        return False
+
+    def replay_tally(self) -> str:
+        """What this node dropped as replays ("" if nothing)."""
+        return ", ".join(f"{n} {kind}" for kind, n in sorted(self.replayed.items()))
 
     def next(self, timeout: float | None = None) -> Received | None:
         """The next data message (oldest first), or None when none came within `timeout` s."""
@@ -274,9 +366,11 @@ class Node:
     def received(self) -> list[Received]:
         """The data messages already in, oldest first, without waiting or looking at liveliness:
         what a service that is told to stop still owes its output."""
-        items = [*self._held, *(self.inbox.get_nowait() for _ in range(self.inbox.qsize()))]
+        arrived = [self.inbox.get_nowait() for _ in range(self.inbox.qsize())]
+        items = [*self._held, *(item for item in arrived
+                                if item[0] not in (ALIVE, QUERY, PROOF, UNPROVEN) and self._admitted(item))]
         self._held.clear()
-        return [item for item in items if item[0] not in (ALIVE, QUERY)]
+        return items
 
     def wait_for(self, services: Sequence[str], timeout: float) -> None:
         """Return once every one of `services` is alive; PeerError naming the missing after `timeout` s.
@@ -284,8 +378,10 @@ class Node:
         deadline = time.monotonic() + timeout
         while missing := sorted(set(services) - self.peers):
             if time.monotonic() >= deadline:
-                raise PeerError(f"no {' and no '.join(missing)} for run {self.run} within {timeout:g} s: "
-                                f"is it running, with the same --run and reachable endpoints?")
+                refused = "; ".join(f"a {service}'s token was ignored: {self.refused[service]}"
+                                    for service in missing if service in self.refused)
+                raise PeerError(f"no {' and no '.join(missing)} for run {self.run} within {timeout:g} s: " + (
+                    refused or "is it running, with the same --run and reachable endpoints?"))
             item = self._take(deadline)
             if item is not None:
                 self._held.append(item)

@@ -39,7 +39,7 @@ ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="Zenoh JSON5
 TimeoutOpt = Annotated[float, typer.Option("--peer-timeout", help="seconds to wait for the run's other services")]
 KeyOpt = Annotated[Optional[Path], typer.Option(
     "--key-file", envvar="CTM_KEY_FILE", help="the run's secret key: the same file for its plant, controller and "
-                                              "recorder (`ctm key --out FILE` makes one)")]
+                                              "recorder (`ctm key --run RUN --out FILE` makes one)")]
 DriveOpt = Annotated[Optional[str], typer.Option(
     "--drive", help="the drive behind the gateway: a name from `ctm drives`, or module:Class (sets plant.drive)")]
 PriorityOpt = Annotated[int, typer.Option("--rt-priority", min=0, max=99,
@@ -59,9 +59,9 @@ def scenario_of(source: str, sets: list[str] | None) -> Scenario:
 
 def run_key(path: Path | None, run: str) -> bytes:
     if path is None:
-        raise RunKeyError(f"no key for run {run}: give --key-file FILE (or set CTM_KEY_FILE); `ctm key --out FILE` "
+        raise RunKeyError(f"no key for run {run}: give --key-file FILE (or set CTM_KEY_FILE); `ctm key --run RUN --out FILE` "
                           "makes one, and the same file goes to the run's plant, controller and recorder")
-    return read_key(path)
+    return read_key(path, run)
 
 
 def _serve(service: str, body: Callable[[Scenario, zenoh.Config, bytes], None], source: str, sets: list[str] | None,

@@ -2,7 +2,9 @@
 
 Event-driven, with no timer of its own: each State in gives one Torque and one Telemetry out,
 so whoever publishes State (a simulator or a drive gateway) sets the pace. It subscribes to
-State only, never to Truth. A State it cannot use is reported as an Event and skipped.
+State only, never to Truth. A State it cannot use is reported as an Event and skipped; a replayed
+one never reaches it (the node drops it), and what was dropped so is told in an Event before the
+last Torque goes, or when the plant ends the run.
 """
 
 from __future__ import annotations
@@ -38,6 +40,12 @@ def run_over(payload: bytes) -> bool:
     return event is not None and event.source == "plant" and event.kind in ("end", "aborted")
 
 
+def tell_replays(node, t: float) -> None:
+    """The replays the node dropped, in one Event (none: nothing to tell)."""
+    if node.replayed:
+        node.event(t, "replayed", f"dropped as replays: {node.replay_tally()}")
+
+
 def main(scenario: Scenario, config: zenoh.Config, run: str, key: bytes, peer_timeout: float = 10.0) -> None:
     """Serve one run as its controller, until it has answered the run's last State or the plant
     has ended the run (a realtime link may have dropped the last States)."""
@@ -64,6 +72,7 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, key: bytes, peer_ti
             if kind == "event":
                 if over_by is None and run_over(payload):
                     over_by = time.monotonic() + END_GRACE_S
+                    tell_replays(node, 0.0)
                     node.required = frozenset()  # the plant may now leave: the run is over
                 continue
             state, why = decode("state", payload)
@@ -72,6 +81,8 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, key: bytes, peer_ti
                 node.event(0.0 if state is None else state.t, "rejected", why, -1 if state is None else state.seq)
                 continue
             torque, telemetry_message = controller.step(state)
+            if state.seq == last:
+                tell_replays(node, state.t)
             torques.put(encode_torque(torque))
             telemetry.put(encode_telemetry(telemetry_message))
             if state.seq == last:  # not >=: a stray State from outside must not end the run

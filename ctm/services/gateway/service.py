@@ -21,6 +21,7 @@ held too, before it is closed.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -43,6 +44,9 @@ PROGRESS_S = 0.5
 # computing hand it over within 0.1 ms instead of Python's default 5 ms.
 SWITCH_S = 1e-4
 FINISH_TIMEOUT_S = 30.0  # how long the plant waits for the recorder to finalise the log
+# A re-arm request is sealed with its wall-clock time (ns): one older than the newest taken, or this
+# far from the plant's clock, is a replay or stale, and refused.
+REARM_WINDOW_S = 30.0
 
 
 class Supervised:
@@ -124,15 +128,63 @@ class Progress:
             self.due = now + PROGRESS_S
 
 
-def rearm(query: zenoh.Query, plant: PlantSide, out: Outputs) -> None:
-    """Answer `ctm arm`: enable the drive and leave the safe state if the gateway is in it, and say what was done."""
-    if plant.gateway is not None and plant.gateway.safe:
+class Rearm:
+    """Answers `ctm arm` on `ctm/<run>/rearm`: a request sealed with the run's key and its wall-clock
+    time, whose JSON payload says who asks (`{"who": …}`). The reply, sealed with the request's
+    counter, is JSON `{"rearmed": bool, "tick": int, "detail": str}`: the tick it re-armed at, or why
+    not (refused, not in the safe state, the run over)."""
+
+    def __init__(self, node: Node, plant: PlantSide, out: Outputs) -> None:
+        self.node, self.plant, self.out = node, plant, out
+        self.channel = rearm_key(node.run)
+        self.newest = 0  # the counter of the newest request taken
+        self.ended = False  # the run is over: nothing to re-arm any more
+        self.refused = 0
+
+    def __call__(self, query: zenoh.Query) -> None:
+        origin = self.node.verify_query(query, self.channel)
+        if origin is None:
+            self.refused += 1
+            if self.refused == 1:
+                self.out.events(self.plant.t, self.plant.k, [("refused", "a re-arm request without the run's "
+                                                                         "authenticator: refused (any more too)")])
+            return self._answer(query, 0, False, "refused: the request does not prove this run's key")
+        why = self._refusal(origin.counter)
+        if why:
+            return self._answer(query, origin.counter, False, why)
+        self.newest = origin.counter
+        who = self._who(query)
+        plant, gateway = self.plant, self.plant.gateway
+        if self.ended:
+            return self._answer(query, origin.counter, False, f"the run is over (ended at tick {plant.k})")
+        if gateway is None or not gateway.safe:
+            return self._answer(query, origin.counter, False, f"not in the safe state (tick {plant.k}): nothing to re-arm")
         plant.drive.enable()
-        plant.gateway.rearm()
-        out.events(plant.t, plant.k, [("rearmed", f"re-armed at tick {plant.k}")])
-        query.reply(query.key_expr, f"re-armed at tick {plant.k}".encode())
-    else:
-        query.reply_err(f"not in the safe state (tick {plant.k}): nothing to re-arm".encode())
+        gateway.rearm()
+        self.out.events(plant.t, plant.k, [("rearmed", f"re-armed at tick {plant.k}, asked by {who}")])
+        self._answer(query, origin.counter, True, f"re-armed at tick {plant.k}")
+
+    def _refusal(self, counter: int) -> str:
+        if self.node.key is None:
+            return ""
+        if counter <= self.newest:
+            return "refused: a replayed request (not newer than one already taken)"
+        skew = abs(time.time_ns() - counter) / 1e9
+        if skew > REARM_WINDOW_S:
+            return f"refused: the request's time is {skew:.0f} s from the plant's clock (at most {REARM_WINDOW_S:g})"
+        return ""
+
+    @staticmethod
+    def _who(query: zenoh.Query) -> str:
+        try:
+            who = json.loads(b"" if query.payload is None else query.payload.to_bytes())["who"]
+        except (ValueError, TypeError, KeyError):
+            return "an unnamed holder of the run's key"
+        return str(who)[:200]
+
+    def _answer(self, query: zenoh.Query, counter: int, rearmed: bool, detail: str) -> None:
+        payload = json.dumps({"rearmed": rearmed, "tick": self.plant.k, "detail": detail}).encode()
+        self.node.reply(query, self.channel, payload, counter)
 
 
 def torque_for(node: Node, plant: PlantSide, out: Outputs, seq: int, timeout: float) -> Torque:
@@ -217,7 +269,7 @@ def leave_after_the_recorder(node: Node) -> None:
         print(f"plant: the recorder of run {node.run} did not finish within {FINISH_TIMEOUT_S:g} s", file=sys.stderr)
 
 
-def serve(node: Node, plant: PlantSide, out: Outputs, progress: Progress, peer_timeout: float) -> None:
+def serve(node: Node, plant: PlantSide, out: Outputs, progress: Progress, peer_timeout: float, rearm: Rearm) -> None:
     """The run: the drive enabled, the start Event, the ticks, the closing Event."""
     scenario = plant.scenario
     channels = [kind for kind in TICK_KINDS if kind != "truth" or plant.drive.has_truth]
@@ -234,10 +286,14 @@ def serve(node: Node, plant: PlantSide, out: Outputs, progress: Progress, peer_t
                 else run_lockstep(node, plant, out, progress, peer_timeout))
     except (PeerError, Stopped, DriveFault) as err:
         try_to_hold(plant.drive)  # whatever ended the run, the arm is left in the drive's safe state
-        node.event(plant.t, "aborted", str(err) or "stopped by a signal", plant.k, counts=plant.final_counts())
+        rearm.ended = True
+        node.event(plant.t, "aborted", str(err) or "stopped by a signal", plant.k,
+                   counts=plant.final_counts(replayed=node.replayed["torque"]))
         leave_after_the_recorder(node)
         raise
-    node.event(plant.t, "end", f"{plant.k} ticks", plant.k, counts=plant.final_counts(**loop))
+    rearm.ended = True
+    node.event(plant.t, "end", f"{plant.k} ticks", plant.k,
+               counts=plant.final_counts(**loop, replayed=node.replayed["torque"]))
     leave_after_the_recorder(node)
 
 
@@ -252,11 +308,12 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, key: bytes, peer_ti
         with open_node("plant", run, scenario.clock.mode, config, key, scenario) as node:
             node.subscribe(node.keys["torque"])
             out = Outputs(node)
-            node.answer(rearm_key(run), lambda query: rearm(query, plant, out))
+            rearm = Rearm(node, plant, out)
+            node.answer(rearm_key(run), rearm)
             node.announce()
             node.wait_for(("controller", "recorder"), peer_timeout)
             node.required = frozenset({"controller", "recorder"})
-            serve(node, plant, out, Progress(plant.steps, progress), peer_timeout)
+            serve(node, plant, out, Progress(plant.steps, progress), peer_timeout, rearm)
     finally:
         drive.close()
 

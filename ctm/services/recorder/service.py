@@ -105,9 +105,9 @@ class Recording:
             for topic, data in written:
                 self.live.log(topic, data, log_time)
 
-    def close(self) -> None:
+    def close(self, replayed: str = "") -> None:
         """Log what still waits for a start Event that never came (at its arrival time), and the
-        count of forged messages."""
+        counts of forged messages and of the `replayed` ones the node dropped."""
         self.tick0 = None
         for waiting in self.waiting:
             self._log(*waiting)
@@ -116,6 +116,9 @@ class Recording:
             counted = ", ".join(f"{n} {kind}" for kind, n in sorted(self.forged.items()))
             self.write_own(Event(t=0.0, source="recorder", kind="forged",
                                  detail=f"not logged, without the run's authenticator: {counted}"))
+        if replayed:
+            self.write_own(Event(t=0.0, source="recorder", kind="replayed",
+                                 detail=f"not logged, already received (replays): {replayed}"))
 
     def time_left(self) -> float | None:
         """How long to wait for the next message: without a closing Event, as long as it takes."""
@@ -148,7 +151,7 @@ def record(node: Node, writer: LogWriter, live: LiveView | None = None) -> Event
             recording.write_own(Event(t=0.0, source="recorder", kind="aborted", detail=why))
         raise
     finally:
-        recording.close()
+        recording.close(node.replay_tally())
     return recording.closing
 
 

@@ -1,0 +1,136 @@
+"""Messages bound to their run, channel and place in their sender's stream: a replayer beside a
+lockstep run re-sends everything it captures (States, Torques, Telemetry, Truth, Events; Telemetry
+on the torque key too), and a previous run's capture is re-sent into the next run under the same
+key bytes. No figure of either run moves; the logs count what was dropped."""
+
+from __future__ import annotations
+
+import queue
+import subprocess
+import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from ctm.apps.inproc import run_inproc
+from ctm.apps.launch import free_port, run_distributed
+from ctm.common.metrics import evaluate
+from ctm.common.scenario import load_scenario
+from ctm.runtime.log import read_log
+from ctm.runtime.runkey import write_key
+from ctm.runtime.transport import zenoh_config
+from test_services import FIELDS
+
+Captured = tuple[str, bytes, bytes | None]  # key expression, payload, attachment
+
+
+class Replayer:
+    """A session on the run's network that re-sends, from a thread of its own, every message of
+    `run` it hears (and each Telemetry once more on the torque key), and anything given to `send`."""
+
+    def __init__(self, endpoint: str, run: str) -> None:
+        self.session = zenoh.open(zenoh_config(connect=[endpoint], env={}))
+        self.heard: queue.SimpleQueue[Captured] = queue.SimpleQueue()
+        self.captured: list[Captured] = []
+        self.sent = 0
+        self.stopping = threading.Event()
+        self.subscriber = self.session.declare_subscriber(f"ctm/{run}/**", lambda sample: self.heard.put((
+            str(sample.key_expr), sample.payload.to_bytes(),
+            None if sample.attachment is None else sample.attachment.to_bytes())),
+            allowed_origin=zenoh.Locality.REMOTE)  # not its own replays again
+        self.thread = threading.Thread(target=self._replay, daemon=True)
+        self.thread.start()
+
+    def _replay(self) -> None:
+        while not self.stopping.is_set():
+            try:
+                key, payload, attachment = self.heard.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            self.captured.append((key, payload, attachment))
+            self.send(key, payload, attachment)
+            if key.endswith("/telemetry"):
+                self.send(key.rsplit("/", 1)[0] + "/torque", payload, attachment)
+
+    def send(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        self.session.put(key, payload, attachment=attachment)
+        self.sent += 1
+
+    def close(self) -> list[Captured]:
+        self.stopping.set()
+        self.thread.join(10)
+        self.subscriber.undeclare()
+        self.session.close()
+        return self.captured
+
+
+def attacked_run(tmp_path: Path, scenario, run: str, key: bytes, old: list[Captured] = (),
+                 old_run: str = "") -> tuple[dict, list[Captured], int]:
+    """A lockstep run with a replayer beside it from the start, which also re-sends `old` (another
+    run's capture) moved onto this run's keys; the result, what it captured and how many it sent."""
+    endpoint, key_file = f"tcp/127.0.0.1:{free_port()}", tmp_path / f"{run}.key"
+    write_key(key_file, run, key)
+    with ThreadPoolExecutor(1) as pool:
+        future = pool.submit(run_distributed, scenario, tmp_path, progress=False, run_id=run, endpoint=endpoint,
+                             key_file=key_file)
+        replayer = Replayer(endpoint, run)
+        try:
+            for key_expr, payload, attachment in old:
+                if future.done():
+                    break
+                replayer.send(key_expr.replace(f"ctm/{old_run}/", f"ctm/{run}/", 1), payload, attachment)
+            result = future.result(timeout=300)
+        finally:
+            captured = replayer.close()
+    return result, captured, replayer.sent
+
+
+def assert_figures_of_inproc(result: dict, scenario) -> None:
+    """The log holds the in-process run's every tick, to the last digit, one message of each per tick."""
+    log = read_log(Path(result["mcap"]))
+    reference = run_inproc(scenario)
+    assert log.complete and log.trace.ticks == scenario.steps
+    for kind in ("state", "torque", "telemetry", "truth"):
+        assert log.counts[kind] == scenario.steps, kind
+    for field in FIELDS:
+        np.testing.assert_array_equal(getattr(log.trace, field), getattr(reference, field), err_msg=field)
+    expected = evaluate(reference)
+    for metric in ("rms_tracking_error", "steady_state_error", "max_tracking_error", "rms_velocity_estimation_error",
+                   "rms_torque"):
+        assert result[metric] == expected[metric], metric
+
+
+@pytest.mark.processes
+def test_a_replayer_and_a_previous_runs_capture_change_no_figure_and_the_logs_count_the_replays(tmp_path: Path) -> None:
+    scenario = load_scenario("paper-2link", ["duration=1"])
+    key = write_key(tmp_path / "first.key", "first")
+    first, captured, sent = attacked_run(tmp_path, scenario, "first", key)
+    assert sent > 2 * scenario.steps and {k.rsplit("/", 1)[1] for k, _, _ in captured} >= {
+        "state", "torque", "telemetry", "truth", "event"}
+    assert_figures_of_inproc(first, scenario)
+    log = read_log(Path(first["mcap"]))
+    end = next(e for e in log.events if e["kind"] == "end" and e["source"] == "plant")
+    assert end["counts"]["replayed"] > 0 and end["counts"]["forged"] > 0  # Torques again; Telemetry as Torques
+    assert end["counts"]["rejected"] == 0 and end["seq"] == scenario.steps
+    said = {(e["source"], e["kind"]) for e in log.events}
+    assert {("plant", "replayed"), ("controller", "replayed"), ("recorder", "replayed")} <= said
+    recorder = next(e["detail"] for e in log.events if e["source"] == "recorder" and e["kind"] == "replayed"
+                    and e["detail"].startswith("not logged"))
+    assert all(kind in recorder for kind in ("event", "state", "torque", "telemetry", "truth")), recorder
+    assert [e["kind"] for e in log.events if e["source"] == "plant"].count("start") == 1
+
+    # The key file of the first run is refused by name for another; under the same key bytes anyway,
+    # the first run's capture, moved onto the second's keys, fails its tags (the run id is in them).
+    reused = subprocess.run([sys.executable, "-m", "ctm.services.serve", "plant", "paper-2link", "--run", "second",
+                             "--key-file", str(tmp_path / "first.key"), "--peer-timeout", "1"],
+                            capture_output=True, text=True, timeout=120)
+    assert reused.returncode == 2 and "first.key is the key of run first, not of run second" in reused.stderr
+    second, _, _ = attacked_run(tmp_path, scenario, "second", key, captured, "first")
+    assert_figures_of_inproc(second, scenario)
+    second_log = read_log(Path(second["mcap"]))
+    second_end = next(e for e in second_log.events if e["kind"] == "end" and e["source"] == "plant")
+    assert second_end["seq"] == scenario.steps and second_end["detail"] == f"{scenario.steps} ticks"

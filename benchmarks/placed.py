@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -24,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the
 from ctm.common.metrics import evaluate  # noqa: E402
 from ctm.common.scenario import load_scenario, to_json  # noqa: E402
 from ctm.runtime.log import read_log  # noqa: E402
-from ctm.runtime.runkey import write_key  # noqa: E402
+from ctm.runtime.runkey import write_fleet_key, write_key  # noqa: E402
 from test_agent import DEPLOY, placed_run  # noqa: E402
 from test_agent_hosts import Star, agents_on_hosts  # noqa: E402
 
@@ -40,7 +41,7 @@ def placed(net: Star, root: Path, scenario: str, sets: list[str]) -> dict:
 
 def by_hand(net: Star, root: Path, spec: Path, run: str) -> dict:
     key, mcap = root / f"{run}.key", root / f"{run}.mcap"
-    write_key(key)
+    write_key(key, run)
     shared = [str(spec), "--run", run, "--peer-timeout", "60", "--key-file", str(key), "--config",
               str(DEPLOY / "agent.json5")]
     procs = [subprocess.Popen([*net.prefix(host), sys.executable, "-m", "ctm.services.serve", service, *shared, "--connect",
@@ -64,17 +65,23 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--scenario", default="paper-panda6")
     args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as scratch:
+        os.environ["CTM_FLEET_KEY"] = str(Path(scratch) / "fleet.key")  # the agents' and the operator's
+        write_fleet_key(Path(scratch) / "fleet.key")
+        with agents_on_hosts(Path(scratch)) as net:
+            rounds(net, Path(scratch), args)
+
+
+def rounds(net: Star, root: Path, args: argparse.Namespace) -> None:
     sets = [f"duration={args.seconds:g}", "clock.mode=realtime"]
-    with tempfile.TemporaryDirectory() as scratch, agents_on_hosts(Path(scratch)) as net:
-        root = Path(scratch)
-        spec = root / "scenario.json"
-        spec.write_bytes(to_json(load_scenario(args.scenario, sets)))
-        for round_ in range(args.rounds):
-            for way, run in (("placed", lambda: placed(net, root, args.scenario, sets)),
-                             ("by hand", lambda: by_hand(net, root, spec, f"by-hand-{round_}"))):
-                started = time.monotonic()
-                result = run()
-                print(line(way, round_, result, time.monotonic() - started), flush=True)
+    spec = root / "scenario.json"
+    spec.write_bytes(to_json(load_scenario(args.scenario, sets)))
+    for round_ in range(args.rounds):
+        for way, run in (("placed", lambda: placed(net, root, args.scenario, sets)),
+                         ("by hand", lambda: by_hand(net, root, spec, f"by-hand-{round_}"))):
+            started = time.monotonic()
+            result = run()
+            print(line(way, round_, result, time.monotonic() - started), flush=True)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from ctm.common.scenario import ScenarioError, builtin_names, load_scenario
-from ctm.services.serve import ConfigOpt, ConnectOpt, ListenOpt, serve
+from ctm.services.serve import ConfigOpt, ConnectOpt, FleetKeyOpt, ListenOpt, serve
 from ctm.services.cia402.command import emulate as emulate_cia402
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
@@ -146,6 +146,7 @@ def run(
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     config: ConfigOpt = None,
+    fleet_key: FleetKeyOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
 ) -> None:
     """Run a scenario and print its per-joint metrics and outcome. Exits 0 if the outcome is ok, 3 if
@@ -176,7 +177,7 @@ def run(
         if inproc:
             result = evaluate(run_inproc(chosen))
         elif wanted:
-            result = placed_run(chosen, wanted, out, connect, listen, config, not as_json, rt_priority)
+            result = placed_run(chosen, wanted, out, connect, listen, config, fleet_key, not as_json, rt_priority)
         else:
             result = run_distributed(chosen, out, progress=not as_json, live=live, rt_priority=rt_priority)
     except (ScenarioError, OutputError, PlacementError) as err:
@@ -202,11 +203,22 @@ def zenoh_options(connect: list[str] | None, listen: list[str] | None, config: P
 
 
 def placed_run(chosen, wanted: dict[str, str], out: Path, connect: list[str] | None, listen: list[str] | None,
-               config: Path | None, progress: bool, rt_priority: int | None) -> dict:
+               config: Path | None, fleet_key: Path | None, progress: bool, rt_priority: int | None) -> dict:
     from ctm.apps.placement import run_placed
 
-    return run_placed(chosen, wanted, out, zenoh_options(connect, listen, config), progress=progress,
-                      rt_priority=rt_priority)
+    return run_placed(chosen, wanted, out, zenoh_options(connect, listen, config), fleet_of(fleet_key),
+                      progress=progress, rt_priority=rt_priority)
+
+
+def fleet_of(path: Path | None) -> bytes:
+    """The fleet key of --fleet-key (or $CTM_FLEET_KEY), or a clean exit naming the problem."""
+    from ctm.common.fleet import FleetKeyError
+    from ctm.runtime.runkey import fleet_key_of
+
+    try:
+        return fleet_key_of(path)
+    except FleetKeyError as err:
+        fail(str(err))
 
 
 @app.command()
@@ -214,6 +226,7 @@ def agents(
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     config: ConfigOpt = None,
+    fleet_key: FleetKeyOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON list")] = False,
 ) -> None:
     """List the agents on the network (`ctm agent` on each machine): name, labels, ctm version, cores, load, services.
@@ -223,14 +236,15 @@ def agents(
     from rich.table import Table
 
     from ctm.common.agents import describe
-    from ctm.apps.placement import agents_on
+    from ctm.apps.placement import Fleet, agents_on
 
+    fleet = fleet_of(fleet_key)
     try:
         session = zenoh.open(zenoh_options(connect, listen, config))
     except zenoh.ZError as err:
         fail(f"cannot reach the agents' network: {err}", code=1)
     with session:
-        found = agents_on(session)
+        found = agents_on(Fleet(session, fleet))
     if as_json:
         print(json.dumps([msgspec.to_builtins(agent) for agent in found]))
         return
@@ -310,6 +324,21 @@ def key(out: Annotated[Path, typer.Option(help="the key file to write (readable 
     except OSError as err:
         fail(f"--out {out}: {err.strerror or err}")
     console.print(f"wrote the key of run {run_id} to {out}", highlight=False)
+
+
+@app.command("fleet-key")
+def fleet_key_command(out: Annotated[Path, typer.Option(help="the fleet key file to write (readable by you only)")]
+                      ) -> None:
+    """Make a fleet credential: install the file on each agent's machine (`ctm agent --fleet-key`) and the
+    operator's (`ctm run --on … --fleet-key`, or $CTM_FLEET_KEY); agents obey only requests that prove it."""
+    from ctm.runtime.runkey import write_fleet_key
+
+    try:
+        write_fleet_key(out)
+    except OSError as err:
+        fail(f"--out {out}: {err.strerror or err}")
+    console.print(f"wrote a fleet key to {out}: copy it to each agent's machine, over a channel you trust",
+                  highlight=False)
 
 
 @app.command()

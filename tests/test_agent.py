@@ -28,13 +28,16 @@ import zenoh
 import ctm
 from ctm.common.agents import (AgentInfo, Fetch, PlacementError, Start, Stop, decode, deployment, encode, loop_refusal,
                            parse_on, place)
+from ctm.common.fleet import seal_run_key
 from ctm.common.keys import agent_key, agent_log_key
 from ctm.common.messages import SCHEMA_HASH
 from ctm.common.metrics import evaluate
 from ctm.common.scenario import ScenarioError, load_scenario, to_json
 from ctm.apps.inproc import run_inproc
 from ctm.apps.launch import free_port
+from ctm.apps.placement import Fleet
 from ctm.runtime.log import read_log
+from ctm.runtime.runkey import write_fleet_key
 from ctm.runtime.transport import zenoh_config
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
@@ -48,11 +51,12 @@ def start(argv: Sequence[str], log: Path, prefix: Sequence[str] = (), cwd: Path 
                                 cwd=cwd)
 
 
-def agent(name: str, endpoint: str, root: Path, prefix: Sequence[str] = (), cwd: Path | None = None) -> subprocess.Popen:
+def agent(name: str, endpoint: str, root: Path, prefix: Sequence[str] = (), cwd: Path | None = None,
+          extra: Sequence[str] = ()) -> subprocess.Popen:
     """`ctm agent NAME`, a client of the router at `endpoint`, its runs under root/NAME (and in its
     command lines: `serving(root)` finds its services)."""
     return start([*CTM, "agent", "--name", name, "--label", f"role={name}", "--config", str(DEPLOY / "agent.json5"),
-                  "--connect", endpoint, "--dir", str(root / name)], root / f"{name}.log", prefix, cwd)
+                  "--connect", endpoint, "--dir", str(root / name), *extra], root / f"{name}.log", prefix, cwd)
 
 
 def terminate(procs: Sequence[subprocess.Popen]) -> None:
@@ -134,7 +138,17 @@ def assert_metrics_equal(placed: dict, reference: dict) -> None:
 
 
 @pytest.fixture(scope="module")
-def network(tmp_path_factory) -> Iterator[tuple[str, Path]]:
+def fleet_key(tmp_path_factory) -> Iterator[bytes]:
+    """The fleet key of this module's agents and operator, in $CTM_FLEET_KEY for every process it starts."""
+    path = tmp_path_factory.mktemp("fleet") / "fleet.key"
+    key = write_fleet_key(path)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("CTM_FLEET_KEY", str(path))
+        yield key
+
+
+@pytest.fixture(scope="module")
+def network(tmp_path_factory, fleet_key: bytes) -> Iterator[tuple[str, Path]]:
     """A router and the agents a, b, c (and solo, pinned to core 0), yielded once `ctm agents` lists them."""
     root = tmp_path_factory.mktemp("agents")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -212,43 +226,47 @@ def test_an_agent_that_is_not_there_is_one_line_naming_those_that_are(network, t
     assert not list(tmp_path.iterdir())
 
 
-def refusal(session: zenoh.Session, key: str, payload: bytes | None) -> str:
-    """The error reply to one request (the test fails if it was carried out, or got no answer)."""
-    (reply,) = session.get(key, payload=payload, timeout=60)
-    assert reply.err is not None, f"{key} was carried out"
-    return reply.err.payload.to_bytes().decode()
+def refusal(fleet: Fleet, key: str, payload: bytes) -> str:
+    """The error reply to one request, sealed with the fleet key (the test fails if it was carried
+    out, or got no answer)."""
+    (reply,) = fleet.replies(fleet.send(key, payload, 60))
+    assert reply[0] is None, f"{key} was carried out"
+    return reply[1]
 
 
-def test_an_agent_refuses_malformed_or_unfit_requests_saying_why_and_lives_on(network) -> None:
+def test_an_agent_refuses_malformed_or_unfit_requests_saying_why_and_lives_on(network, fleet_key: bytes) -> None:
     endpoint, root = network
     scenario = load_scenario("paper-2link", ["duration=0.5"])
-    good = Start(run="by-hand", service="plant", scenario=to_json(scenario), key=bytes(32), version=ctm.__version__,
-                 schema=SCHEMA_HASH)
+    good = Start(run="by-hand", service="plant", scenario=to_json(scenario), version=ctm.__version__,
+                 sealed_key=seal_run_key(fleet_key, bytes(32), "a", "by-hand", "plant"), schema=SCHEMA_HASH)
     unstable = load_scenario("paper-2link", ["control.wc=2000"])
     with zenoh.open(zenoh_config(connect=[endpoint], env={})) as session:
+        fleet = Fleet(session, fleet_key)
         start, stop = agent_key("a", "start"), agent_key("a", "stop")
-        assert "a Start request needs a payload" in refusal(session, start, None)
-        assert "malformed Start request" in refusal(session, start, b"\xc1 not msgpack")
-        assert "`$.service`" in refusal(session, start, encode(msgspec.structs.replace(good, service="sh")))
-        assert "`$.key`" in refusal(session, start, encode(msgspec.structs.replace(good, key=b"short")))
-        assert "run id '../x'" in refusal(session, start, encode(msgspec.structs.replace(good, run="../x")))
-        assert "refuses the scenario of run by-hand: " in refusal(session, start, encode(
+        assert "malformed Start request" in refusal(fleet, start, b"\xc1 not msgpack")
+        assert "`$.service`" in refusal(fleet, start, encode(msgspec.structs.replace(good, service="sh")))
+        assert "`$.sealed_key`" in refusal(fleet, start, encode(msgspec.structs.replace(good, sealed_key=b"short")))
+        # A drive named by module:Class is never imported unless the agent's own --allow-drive names it.
+        assert "agent a does not load drive os:system" in refusal(fleet, start, encode(msgspec.structs.replace(
+            good, scenario=to_json(load_scenario("paper-2link", ["plant.drive=os:system"])))))
+        assert "run id '../x'" in refusal(fleet, start, encode(msgspec.structs.replace(good, run="../x")))
+        assert "refuses the scenario of run by-hand: " in refusal(fleet, start, encode(
             msgspec.structs.replace(good, scenario=b'{"duration": -1}')))
-        assert "stability check" in refusal(session, start, encode(msgspec.structs.replace(
+        assert "stability check" in refusal(fleet, start, encode(msgspec.structs.replace(
             good, scenario=to_json(unstable))))
-        assert "unknown drive 'nodrive'" in refusal(session, start, encode(msgspec.structs.replace(
+        assert "unknown drive 'nodrive'" in refusal(fleet, start, encode(msgspec.structs.replace(
             good, scenario=to_json(load_scenario("paper-2link", ["plant.drive=nodrive"])))))
-        assert "the request comes from ctm 0.0.1" in refusal(session, start, encode(
+        assert "the request comes from ctm 0.0.1" in refusal(fleet, start, encode(
             msgspec.structs.replace(good, version="0.0.1")))
         # No requester holds ctm/alive/launcher/by-hand: nobody would be there to stop the plant.
-        assert "no requester holds ctm/alive/launcher/by-hand" in refusal(session, start, encode(good))
-        assert "malformed Stop request" in refusal(session, stop, encode(Fetch(offset=0)))
-        assert "holds no recorder of run by-hand" in refusal(session, agent_log_key("a", "by-hand"),
+        assert "no requester holds ctm/alive/launcher/by-hand" in refusal(fleet, start, encode(good))
+        assert "malformed Stop request" in refusal(fleet, stop, encode(Fetch(offset=0)))
+        assert "holds no recorder of run by-hand" in refusal(fleet, agent_log_key("a", "by-hand"),
                                                              encode(Fetch(offset=0)))
-        (reply,) = session.get(agent_key("a", "info"), timeout=30)  # and it is still there
-        assert decode(AgentInfo, reply.ok.payload.to_bytes()).services == []
-        (reply,) = session.get(stop, payload=encode(Stop(run="by-hand", forget=True)), timeout=30)
-        assert reply.ok is not None  # stopping what is not there is no error
+        ((info, _),) = fleet.replies(fleet.send(agent_key("a", "info"), b"", 30))  # and it is still there
+        assert decode(AgentInfo, info).services == []
+        ((stopped, _),) = fleet.replies(fleet.send(stop, encode(Stop(run="by-hand", forget=True)), 30))
+        assert stopped is not None  # stopping what is not there is no error
     assert not serving(root)
 
 
@@ -298,11 +316,12 @@ def test_the_agents_stop_a_placed_run_whose_requester_dies(network, tmp_path: Pa
 def test_a_drive_known_only_where_the_plant_runs_is_checked_there_and_its_failure_comes_back(
         network, tmp_path: Path) -> None:
     """An agent started where toy_drives.py is (as a drive's module is on the drive's machine only):
-    it accepts the drive this machine does not have, whose bus fails at its 200th write; the plant's
-    last lines come back through the agent, quoted by the run, which stops the rest."""
+    it accepts the drive this machine does not have (its own --allow-drive names it), whose bus
+    fails at its 200th write; the plant's last lines come back through the agent, quoted by the
+    run, which stops the rest."""
     endpoint, root = network
     tests = Path(__file__).resolve().parent
-    drive = agent("rig", endpoint, root, cwd=tests)
+    drive = agent("rig", endpoint, root, cwd=tests, extra=["--allow-drive", "toy_drives:Faulty"])
     try:
         wait_for_agents(endpoint, ["rig"])
         out = subprocess.run([*placed_run(endpoint, tmp_path, "plant=rig", "duration=5", "plant.drive=toy_drives:Faulty"),

@@ -22,12 +22,12 @@ from typing import Iterator, Sequence
 import pytest
 
 from ctm.runtime.log import read_log
-from test_agent import (CTM, DEPLOY, listed, logs, none_left, placed_run, serving, start, terminate, ticking,
-                        wait_for_agents)
+from test_agent import (CTM, DEPLOY, fleet_key, listed, logs, none_left, placed_run, serving, start,  # noqa: F401
+                        terminate, ticking, wait_for_agents)
 from test_hosts import Host, ip, pytestmark as needs_root
 from test_secure import SECURE, deployment
 
-pytestmark = needs_root  # root and iproute2, or skip
+pytestmark = [needs_root, pytest.mark.usefixtures("fleet_key")]  # root and iproute2, or skip; the agents' fleet key
 LEAVES = {"drive": ["--label", "drive=true"], "ctl": [], "desk": []}  # the hub (router host) has an agent too
 PORT = 7447
 
@@ -143,18 +143,24 @@ def ask_to_start(net: Star, root: Path, who: str, timeout: float) -> subprocess.
     """From the operator's host, with `who`'s certificate: a Start the agent on the drive host would
     carry out (a valid request, its requester's token declared), and what came back within `timeout` s."""
     script = f"""
-import zenoh, ctm
+import os, zenoh, ctm
+from ctm.apps.placement import Fleet
 from ctm.common.agents import Start, encode
+from ctm.common.fleet import seal_run_key
+from ctm.runtime.runkey import read_fleet_key
 from ctm.common.keys import agent_key, launcher_token
 from ctm.common.messages import SCHEMA_HASH
 from ctm.common.scenario import load_scenario, to_json
 from ctm.runtime.transport import zenoh_config
 with zenoh.open(zenoh_config([{net.endpoint('desk', 'tls')!r}], (), {str(root / f'{who}.json5')!r})) as session:
     token = session.liveliness().declare_token(launcher_token("not-yours"))
-    request = Start(run="not-yours", service="plant", scenario=to_json(load_scenario("paper-2link")), key=bytes(32),
+    fleet_key = read_fleet_key(os.environ["CTM_FLEET_KEY"])
+    fleet = Fleet(session, fleet_key)
+    request = Start(run="not-yours", service="plant", scenario=to_json(load_scenario("paper-2link")),
+                    sealed_key=seal_run_key(fleet_key, bytes(32), "drive", "not-yours", "plant"),
                     version=ctm.__version__, schema=SCHEMA_HASH)
-    for reply in session.get(agent_key("drive", "start"), payload=encode(request), timeout={timeout}):
-        print("ok" if reply.ok is not None else "refused: " + reply.err.payload.to_bytes().decode())
+    for payload, refusal in fleet.replies(fleet.send(agent_key("drive", "start"), encode(request), {timeout})):
+        print("ok" if payload is not None else "refused: " + refusal)
 """
     return subprocess.run([*net.prefix("desk"), sys.executable, "-c", script], capture_output=True, text=True,
                           timeout=120)

@@ -10,22 +10,28 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import zenoh
 
 import ctm
 from ctm.common.agents import AgentInfo, Start, decode, encode
+from ctm.common.fleet import seal_run_key
 from ctm.common.keys import agent_key, launcher_token
 from ctm.common.messages import SCHEMA_HASH
 from ctm.common.metrics import evaluate
 from ctm.common.scenario import load_scenario, to_json
 from ctm.apps.inproc import run_inproc
 from ctm.apps.launch import free_port
+from ctm.apps.placement import Fleet
 from ctm.runtime.transport import zenoh_config
-from test_agent import CTM, assert_metrics_equal, none_left, placed_run, serving, start, terminate, wait_for_agents
+from test_agent import (CTM, assert_metrics_equal, fleet_key, none_left, placed_run, serving, start,  # noqa: F401
+                        terminate, wait_for_agents)
 from test_secure import SECURE, deployment, session_of
 
+pytestmark = pytest.mark.processes
 
-def test_only_the_operators_certificate_may_ask_an_agent_to_start_anything(tmp_path: Path) -> None:
+
+def test_only_the_operators_certificate_may_ask_an_agent_to_start_anything(tmp_path: Path, fleet_key: bytes) -> None:
     endpoint = f"tls/127.0.0.1:{free_port()}"
     root = deployment(tmp_path, endpoint)
     subprocess.run([sys.executable, str(SECURE / "certs.py"), str(root / "certs"), "--service", "agent"], check=True,
@@ -38,9 +44,9 @@ def test_only_the_operators_certificate_may_ask_an_agent_to_start_anything(tmp_p
     try:
         wait_for_agents(endpoint, ["lab"], config=operator)
         scenario = load_scenario("paper-2link", ["duration=0.5"])
-        request = Start(run="not-yours", service="plant", scenario=to_json(scenario), key=bytes(32),
-                        version=ctm.__version__, schema=SCHEMA_HASH)
-        # A request the agent would carry out: a valid Start, and the requester's token is there
+        request = Start(run="not-yours", service="plant", scenario=to_json(scenario), version=ctm.__version__,
+                        sealed_key=seal_run_key(fleet_key, bytes(32), "lab", "not-yours", "plant"), schema=SCHEMA_HASH)
+        # A request the agent would carry out but for the fleet credential: a valid Start, and the requester's token is there
         # (the recorder's certificate may declare tokens). From a service's certificate and from a
         # stranger's (signed by the CA, named by no policy), the router drops it: no answer, nothing
         # started, and not even who the agent is.
@@ -51,8 +57,9 @@ def test_only_the_operators_certificate_may_ask_an_agent_to_start_anything(tmp_p
                 assert list(session.get(agent_key("lab", "info"), timeout=3)) == []
             token.undeclare()
         with zenoh.open(zenoh_config(file=operator)) as session:
-            (reply,) = session.get(agent_key("lab", "info"), timeout=30)
-            assert decode(AgentInfo, reply.ok.payload.to_bytes()).services == []
+            fleet = Fleet(session, fleet_key)
+            ((info, _),) = fleet.replies(fleet.send(agent_key("lab", "info"), b"", 30))
+            assert decode(AgentInfo, info).services == []
         assert "not-yours" not in (root / "lab.log").read_text()
         # The operator's run goes through, its services each with their own certificate.
         out = subprocess.run(placed_run(endpoint, tmp_path / "runs", "plant=lab,controller=lab,recorder=lab",

@@ -11,6 +11,14 @@ and when it is stopped itself (SIGTERM, Ctrl-C). It answers how each service is 
 tick; the exit code and the last lines of stderr once it has exited), and hands out the recorder's
 MCAP in chunks.
 
+It obeys only its operators: every request must be sealed with the fleet key (common/fleet.py)
+installed on this machine, and its time within the window; one that is not is refused, counted
+and said (the first, then every REFUSED_EVERY-th), never acted on. A request taken already (a
+replay) is not acted on again, only answered again; every answer is sealed to its requester, and
+the run key comes sealed to this agent. It imports only the drives it knows: the registered
+ones (`ctm drives`) and the `module:Class` drives its own `--allow-drive` names, never one a request
+names otherwise.
+
 Zenoh callbacks only queue the query (or the token change) for the agent's own loop, which does
 every reply and every other Zenoh call; a malformed request is an error reply naming what is
 wrong, never the agent's end.
@@ -28,6 +36,7 @@ import socket
 import sys
 import tempfile
 import threading
+import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,11 +48,13 @@ import typer
 import ctm
 from ctm.common.agents import (AgentInfo, Fetch, LogChunk, RunStatus, ServiceStatus, Start, Started, Stop, Stopping,
                            decode, encode, is_loop, loop_refusal, parse_labels)
+from ctm.common.auth import verify
+from ctm.common.fleet import Answer, FleetKeyError, RequestGuard, encrypt, open_run_key, reply_associated, request_key
 from ctm.common.keys import (KeyExprError, agent_key, agent_log_key, agent_status_key, agent_token, check_agent_name,
                          check_run_id, launcher_token)
 from ctm.common.messages import SCHEMA_HASH
 from ctm.apps.launch import Services, serve_command
-from ctm.runtime.runkey import write_key
+from ctm.runtime.runkey import read_fleet_key, write_key
 
 if TYPE_CHECKING:
     import zenoh
@@ -51,6 +62,7 @@ if TYPE_CHECKING:
 POLL_S = 0.2  # how often the loop looks at its services and the stop flag
 CHUNK_BYTES = 1 << 20  # of the log, per reply
 REQUESTER_WAIT_S = 2.0  # for the requester's token to be known, when a start arrives before it
+REFUSED_EVERY = 100  # after the first, every this many refused requests are said
 
 
 class Refused(Exception):
@@ -119,9 +131,13 @@ class Agent:
     """The agent on its Zenoh session (see the module's docstring)."""
 
     def __init__(self, session: zenoh.Session, name: str, labels: dict[str, str], transport: Transport,
-                 workdir: Path) -> None:
+                 workdir: Path, fleet: bytes, allowed_drives: frozenset[str] = frozenset()) -> None:
         self.session, self.name, self.labels = session, name, labels
         self.transport, self.workdir = transport, workdir
+        self.fleet, self.request_key, self.guard = fleet, request_key(fleet), RequestGuard()
+        self.allowed_drives = allowed_drives
+        self.refused = 0  # requests without the fleet credential, or out of the window
+        self.replayed = 0  # requests taken already, answered again
         self.runs: dict[str, dict[str, Job]] = {}
         self.forgotten: set[str] = set()  # runs whose files go once their services have exited
         self.requesters: set[str] = set()  # runs whose requester's token is there
@@ -146,15 +162,47 @@ class Agent:
         return lambda query: self.inbox.put(lambda: self.answer(query, handler))
 
     def answer(self, query: zenoh.Query, handler: Callable[[zenoh.Query], list[tuple[str, msgspec.Struct]]]) -> None:
-        """Reply to `query` with what `handler` makes of it, or with an error that says why not."""
+        """Reply to `query` with what `handler` makes of it, each reply sealed to the requester, or with
+        an error that says why not; a request without the fleet credential is refused unread, and
+        one taken already is answered again as it was, not carried out twice."""
         with query:
-            try:
-                for key, reply in handler(query):
-                    query.reply(key, encode(reply))
-            except (Refused, ValueError, OSError) as err:  # ValueError: malformed, a bad id, a bad scenario
-                query.reply_err(str(err))
-            except Exception as err:  # a request must never end the agent: say what broke instead
-                query.reply_err(f"agent {self.name} failed on this request: {type(err).__name__}: {err}")
+            asked = str(query.key_expr)
+            attachment = None if query.attachment is None else query.attachment.to_bytes()
+            origin = verify(self.request_key, asked, payload_of(query) or b"", attachment)
+            why, again = ("it does not prove the fleet credential", None) if origin is None else self.guard.check(
+                origin, time.time_ns())
+            if why:
+                self.refuse(asked, why)
+                query.reply_err(f"agent {self.name} refused the request: {why}")
+                return
+            if again is None:
+                answer = self.carry_out(query, handler)
+                self.guard.remember(origin, answer)
+            else:
+                answer = again
+                self.replayed += 1
+                if self.replayed == 1 or self.replayed % REFUSED_EVERY == 0:
+                    say(f"answered a request on {asked} taken already again, not carried out twice "
+                        f"({self.replayed} so far)")
+            for key, payload, refusal in answer:
+                if payload is None:
+                    query.reply_err(refusal)
+                else:
+                    query.reply(key, encrypt(self.fleet, payload, reply_associated(key, origin.counter)))
+
+    def carry_out(self, query: zenoh.Query, handler: Callable[[zenoh.Query], list[tuple[str, msgspec.Struct]]]
+                  ) -> Answer:
+        try:
+            return [(key, encode(reply), "") for key, reply in handler(query)]
+        except (Refused, ValueError, OSError) as err:  # ValueError: malformed, a bad id, a bad scenario, a sealed key
+            return [("", None, str(err))]
+        except Exception as err:  # a request must never end the agent: say what broke instead
+            return [("", None, f"agent {self.name} failed on this request: {type(err).__name__}: {err}")]
+
+    def refuse(self, asked: str, why: str) -> None:
+        self.refused += 1
+        if self.refused == 1 or self.refused % REFUSED_EVERY == 0:
+            say(f"refused a request on {asked}: {why} ({self.refused} refused so far)")
 
     def serve(self, stopped: threading.Event) -> None:
         while not stopped.is_set():
@@ -185,7 +233,8 @@ class Agent:
         spec = folder / f"{request.service}.json"
         spec.write_bytes(request.scenario)
         key_file = folder / "run.key"
-        write_key(key_file, request.run, request.key)
+        write_key(key_file, request.run, open_run_key(self.fleet, request.sealed_key, self.name, request.run,
+                                                      request.service))
         argv = serve_command(request.service, spec, request.run, request.peer_timeout, key_file,
                              self.transport.args(request.service), folder / f"{request.run}.mcap",
                              rt_priority=request.rt_priority)
@@ -213,6 +262,7 @@ class Agent:
             scenario = from_json(request.scenario)
             validate(scenario)
             if request.service == "plant":
+                self.known_drive(scenario.plant.drive)
                 check_drive(scenario)  # here, where the drive is
         except (msgspec.DecodeError, msgspec.ValidationError, ScenarioError) as err:
             raise Refused(f"agent {self.name} refuses the scenario of run {request.run}: {err}") from None
@@ -223,6 +273,12 @@ class Agent:
             raise Refused(f"no requester holds {launcher_token(request.run)}: agent {self.name} runs a service only "
                           "for a requester that is there to stop it")
         return scenario.clock.mode
+
+    def known_drive(self, drive: str) -> None:
+        """Refuse, before anything is imported, a `module:Class` drive this agent's --allow-drive does not name."""
+        if ":" in drive and drive not in self.allowed_drives:
+            raise Refused(f"agent {self.name} does not load drive {drive}: it runs the registered drives (`ctm "
+                          "drives`) and the module:Class drives its own --allow-drive names")
 
     def folder(self, run: str) -> Path:
         """Where the run's files go: `run-<id>`, so that no run id ('..' is one) names another directory."""
@@ -307,6 +363,9 @@ class Agent:
             thread.start()
         for thread in stopping:
             thread.join()
+        if self.refused or self.replayed:
+            say(f"refused {self.refused} requests without the fleet credential or out of its window; answered "
+                f"{self.replayed} replayed ones again, carrying out none")
         for declared in self._declared:
             declared.undeclare()
 
@@ -328,7 +387,7 @@ def already_there(session: zenoh.Session, name: str) -> bool:
 
 
 def serve_agent(name: str, labels: dict[str, str], config: zenoh.Config, transport: Transport,
-                workdir: Path | None) -> int:
+                workdir: Path | None, fleet: bytes, allowed_drives: frozenset[str] = frozenset()) -> int:
     """Run the agent until SIGTERM or Ctrl-C; its exit code."""
     import zenoh
 
@@ -342,7 +401,7 @@ def serve_agent(name: str, labels: dict[str, str], config: zenoh.Config, transpo
         if already_there(session, name):
             say(f"an agent named {name} is already on this network: give this one another --name")
             return 1
-        agent = Agent(session, name, labels, transport, folder)
+        agent = Agent(session, name, labels, transport, folder, fleet, allowed_drives)
         say(f"{name} is up (labels: {', '.join(f'{k}={v}' for k, v in labels.items()) or 'none'}; "
             f"runs' files in {folder})")
         try:
@@ -379,11 +438,17 @@ def command(
     service_configs: Annotated[Optional[Path], typer.Option(
         "--service-configs", help="a directory of plant.json5, controller.json5 and recorder.json5: the Zenoh config "
                                   "of each service it starts (default: the agent's own)")] = None,
+    fleet_key: Annotated[Optional[Path], typer.Option(
+        "--fleet-key", envvar="CTM_FLEET_KEY", help="the fleet credential its operators hold (`ctm fleet-key`): "
+                                                    "every request must prove it")] = None,
+    allow_drive: Annotated[Optional[list[str]], typer.Option(
+        "--allow-drive", help="a module:Class drive this agent may load, repeatable (registered drives always)")] = None,
 ) -> None:
     """Start services of runs on this machine when `ctm run --on` asks: one agent per machine.
 
-    Runs until SIGTERM or Ctrl-C, which stop every service it started. Exits 0 then, 1 if an agent
-    of the same name is already on the network, 2 for bad options."""
+    It obeys only requests sealed with its fleet key. Runs until SIGTERM or Ctrl-C, which stop every
+    service it started. Exits 0 then, 1 if an agent of the same name is already on the network, 2
+    for bad options."""
     import zenoh
 
     from ctm.runtime.transport import zenoh_config
@@ -393,9 +458,14 @@ def command(
         labels = parse_labels(label or [])
         source = config or (Path(os.environ["ZENOH_CONFIG"]) if os.environ.get("ZENOH_CONFIG") else None)
         zenoh_options = zenoh_config(connect or (), listen or (), source)
+        if fleet_key is None:
+            raise FleetKeyError("an agent obeys only the holders of its fleet key: give --fleet-key FILE (or set "
+                                "CTM_FLEET_KEY); `ctm fleet-key --out FILE` makes one, installed on each agent's "
+                                "machine and the operator's")
+        fleet = read_fleet_key(fleet_key)
     except (KeyExprError, ValueError, zenoh.ZError) as err:
         print(f"error: {err}", file=sys.stderr)
         raise typer.Exit(2)
     transport = Transport(tuple(connect or ()), tuple(listen or ()), source and source.resolve(),
                           service_configs and service_configs.resolve())
-    raise typer.Exit(serve_agent(name, labels, zenoh_options, transport, workdir))
+    raise typer.Exit(serve_agent(name, labels, zenoh_options, transport, workdir, fleet, frozenset(allow_drive or ())))

@@ -29,7 +29,7 @@ import typer
 
 from ctm.common.scenario import Scenario
 from ctm.runtime.scheduling import RT_PRIORITY
-from ctm.services.serve import ConfigOpt, ConnectOpt, ListenOpt
+from ctm.services.serve import ConfigOpt, ConnectOpt, FleetKeyOpt, ListenOpt
 
 if TYPE_CHECKING:
     from ctm.common.drive import Drive
@@ -117,13 +117,13 @@ def bare_plant_calls(drive: Drive) -> Callable[[], int]:
 
 def authentication_cost(rounds: int = 20000) -> dict:
     """Sealing one 130-byte message and checking it, as every message of a run is [µs]."""
-    from ctm.common.auth import Sealer, new_key, verify
+    from ctm.common.auth import Sealer, Verifier, new_key
 
     key, payload, channel = new_key(), bytes(130), "ctm/bench/state"
-    sealer = Sealer(key, channel, "plant")
+    sealer, verifier = Sealer(key, channel, "plant"), Verifier(key)
     started = time.perf_counter_ns()
     for _ in range(rounds):
-        verify(key, channel, payload, sealer.seal(payload))
+        verifier.verify(channel, payload, sealer.seal(payload))
     return {"tag_and_check": (time.perf_counter_ns() - started) / rounds / 1e3}
 
 
@@ -267,6 +267,7 @@ def command(
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     config: ConfigOpt = None,
+    fleet_key: FleetKeyOpt = None,
 ) -> None:
     """Measure this machine for a scenario, each figure beside its baseline from the same run, with
     a verdict against the scenario's rate; with --on, the loop of a deployment: its services on the
@@ -308,8 +309,9 @@ def command(
 
     try:
         chosen = load_scenario(scenario, sets)
-        results = bench(chosen, parts, rt_priority, show, placed_runner(on, connect, listen, config, rt_priority))
-    except (ScenarioError, LaunchError, PlacementError) as error:
+        results = bench(chosen, parts, rt_priority, show, placed_runner(on, connect, listen, config, fleet_key,
+                                                                                    rt_priority))
+    except (ScenarioError, LaunchError, PlacementError, ValueError) as error:
         refuse(str(error))
     except ZError as error:
         refuse(f"Zenoh config: {error}")
@@ -318,13 +320,15 @@ def command(
 
 
 def placed_runner(on: list[str] | None, connect: list[str] | None, listen: list[str] | None, config: Path | None,
-                  rt_priority: int) -> Runner | None:
+                  fleet_key: Path | None, rt_priority: int) -> Runner | None:
     """The realtime run of the loop part placed as `ctm run --on` places it (None: here)."""
     if not on:
         return None
     from ctm.common.agents import parse_on
     from ctm.apps.placement import run_placed
+    from ctm.runtime.runkey import fleet_key_of
     from ctm.runtime.transport import zenoh_config
 
-    wanted, zenoh = parse_on(on), zenoh_config(connect or (), listen or (), config)
-    return lambda scenario, out: run_placed(scenario, wanted, out, zenoh, progress=False, rt_priority=rt_priority)
+    wanted, zenoh, fleet = parse_on(on), zenoh_config(connect or (), listen or (), config), fleet_key_of(fleet_key)
+    return lambda scenario, out: run_placed(scenario, wanted, out, zenoh, fleet, progress=False,
+                                            rt_priority=rt_priority)

@@ -9,6 +9,10 @@ run's `Where` for ctm.apps.launch: the same supervision, progress bar, stop on a
 and outcome as a local run, fed by polling each agent's `ctm/agent/<name>/runs/<run>`. Once the
 services have exited, the recorder's MCAP comes back into `--out` from its agent in chunks, checked
 by size and SHA-256, and the agents forget the run.
+
+Every request is sealed with the fleet key (common/fleet.py) and every reply taken only if the
+agent sealed it to that request: a stranger can neither ask the agents nor answer for them nor
+read their answers, and the run key goes to each agent sealed to it.
 """
 
 from __future__ import annotations
@@ -25,7 +29,8 @@ from rich.console import Console
 import ctm
 from ctm.common.agents import (AgentInfo, Fetch, LogChunk, PlacementError, RunStatus, ServiceStatus, Start, Started,
                            Stop, decode, encode, place)
-from ctm.common.auth import new_key
+from ctm.common.auth import new_key, seal
+from ctm.common.fleet import decrypt, reply_associated, request_key, requester_name, seal_run_key
 from ctm.common.keys import SERVICES, agent_key, agent_log_key, agent_status_key, agent_token, check_run_id, launcher_token
 from ctm.common.messages import SCHEMA_HASH
 from ctm.common.scenario import Scenario, to_json
@@ -48,19 +53,51 @@ class NoAnswer(LaunchError):
     """An agent that did not answer a request."""
 
 
-def ask(session: zenoh.Session, key: str, request: msgspec.Struct | None, reply: type[msgspec.Struct],
+class Fleet:
+    """The operator's side of the fleet credential, on its session: requests sealed with this
+    process's own sender name and a counter that grows with the clock, replies checked."""
+
+    def __init__(self, session: zenoh.Session, fleet: bytes) -> None:
+        self.session, self.fleet, self.key = session, fleet, request_key(fleet)
+        self.sender, self.counter = requester_name(), 0
+        self._lock = threading.Lock()  # the poller's requests and the main thread's
+
+    def send(self, key: str, payload: bytes, timeout: float) -> tuple[int, object]:
+        """Start the query; its counter and its replies (an iterator), for `replies`."""
+        with self._lock:  # counters leave in the order they are given
+            self.counter = max(time.time_ns(), self.counter + 1)
+            return self.counter, self.session.get(key, payload=payload, timeout=timeout,
+                                                  attachment=seal(self.key, key, self.sender, self.counter, payload))
+
+    def replies(self, sent: tuple[int, object]) -> list[tuple[bytes | None, str]]:
+        """(payload, "") of each reply the agent sealed for this query, (None, its text) of each refusal;
+        a reply that is not sealed so is left out."""
+        counter, replies = sent
+        found = []
+        for reply in replies:
+            if reply.ok is None:
+                found.append((None, reply.err.payload.to_bytes().decode(errors="replace")))
+                continue
+            payload = decrypt(self.fleet, reply.ok.payload.to_bytes(), reply_associated(str(reply.ok.key_expr), counter))
+            if payload is not None:
+                found.append((payload, ""))
+        return found
+
+
+def ask(fleet: Fleet, key: str, request: msgspec.Struct | None, reply: type[msgspec.Struct],
         timeout: float = ANSWER_S) -> msgspec.Struct:
     """The reply to one request; PlacementError with the agent's reason if it refused, NoAnswer if it said nothing."""
-    for answer in session.get(key, payload=None if request is None else encode(request), timeout=timeout):
-        if answer.ok is not None:
-            return decode(reply, answer.ok.payload.to_bytes())
-        raise PlacementError(answer.err.payload.to_bytes().decode(errors="replace"))
-    raise NoAnswer(f"no answer on {key} within {timeout:g} s")
+    for payload, refusal in fleet.replies(fleet.send(key, b"" if request is None else encode(request), timeout)):
+        if payload is not None:
+            return decode(reply, payload)
+        raise PlacementError(refusal)
+    raise NoAnswer(f"no answer on {key} within {timeout:g} s (sealed with this fleet key)")
 
 
-def agents_on(session: zenoh.Session, names: Sequence[str] = (), timeout: float = DISCOVERY_S) -> list[AgentInfo]:
+def agents_on(fleet: Fleet, names: Sequence[str] = (), timeout: float = DISCOVERY_S) -> list[AgentInfo]:
     """The agents on the network, each as it describes itself. Their tokens say who is there, asked
     until no new one has come for SETTLE_S and every one of `names` is there, or for `timeout`."""
+    session = fleet.session
     deadline = time.monotonic() + timeout
     seen: set[str] = set()
     since = time.monotonic()
@@ -72,29 +109,33 @@ def agents_on(session: zenoh.Session, names: Sequence[str] = (), timeout: float 
         time.sleep(POLL_S / 2)
     infos: dict[str, AgentInfo] = {}
     deadline = time.monotonic() + ANSWER_S
+    refusals: set[str] = set()
     while seen - infos.keys() and time.monotonic() < deadline:  # a queryable may trail its token a moment
-        for reply in session.get(agent_key("*", "info"), timeout=1.0):
+        for payload, refusal in fleet.replies(fleet.send(agent_key("*", "info"), b"", 1.0)):
             try:
-                info = decode(AgentInfo, reply.ok.payload.to_bytes()) if reply.ok is not None else None
+                info = decode(AgentInfo, payload) if payload is not None else None
             except ValueError:
                 continue  # not an agent of this protocol: leave it out
+            refusals.update({refusal} - {""})
             if info is not None and info.name in seen:
                 infos[info.name] = info
     for name in sorted(seen - infos.keys()):
+        why = f" (refusals: {'; '.join(sorted(refusals))})" if refusals else ""
         Console(stderr=True).print(f"[yellow]warning:[/yellow] agent {name} is on the network but did not say what "
-                                   f"it is within {ANSWER_S:g} s: left out", highlight=False)
+                                   f"it is within {ANSWER_S:g} s{why}: left out", highlight=False)
     return sorted(infos.values(), key=lambda info: info.name)
 
 
 class Placed:
     """A run's services on agents, as ctm.apps.launch supervises them (its `Where`)."""
 
-    def __init__(self, session: zenoh.Session, run: str, scenario: Scenario, agents: dict[str, AgentInfo],
+    def __init__(self, fleet: Fleet, run: str, scenario: Scenario, agents: dict[str, AgentInfo],
                  rt_priority: int | None = None, peer_timeout: float = PEER_TIMEOUT_S) -> None:
-        self.session, self.run = session, run
+        self.fleet, self.session, self.run = fleet, fleet.session, run
         self.at = {service: agent.name for service, agent in agents.items()}
         key, resolved = new_key(), to_json(scenario)  # the run's key: this run's only, as a local run's
-        self.requests = {service: Start(run=run, service=service, scenario=resolved, key=key, version=ctm.__version__,
+        self.requests = {service: Start(run=run, service=service, scenario=resolved, version=ctm.__version__,
+                                        sealed_key=seal_run_key(fleet.fleet, key, self.at[service], run, service),
                                         schema=SCHEMA_HASH, peer_timeout=peer_timeout, rt_priority=rt_priority)
                          for service in agents}
         self.started: list[str] = []
@@ -103,7 +144,7 @@ class Placed:
         self.gone: set[str] = set()  # agents whose token is not there
         self._polling = threading.Event()
         self._poller = threading.Thread(target=self._poll, daemon=True, name=f"polls {run}")
-        self._watch = session.liveliness().declare_subscriber(agent_token("*"), self._on_agent_token)
+        self._watch = self.session.liveliness().declare_subscriber(agent_token("*"), self._on_agent_token)
 
     def _on_agent_token(self, sample: zenoh.Sample) -> None:  # a callback: no Zenoh calls
         import zenoh
@@ -116,7 +157,7 @@ class Placed:
         what was started if one refuses or a signal comes."""
         try:
             for service in SERVICES:
-                ask(self.session, agent_key(self.at[service], "start"), self.requests[service], Started, START_S)
+                ask(self.fleet, agent_key(self.at[service], "start"), self.requests[service], Started, START_S)
                 self.started.append(service)
         except BaseException:
             self.stop()
@@ -135,12 +176,12 @@ class Placed:
         when its agent's token has gone and the agent does not answer (a token alone may go and
         come back with a link that was down for a moment)."""
         agents = {self.at[service] for service in self.started}
-        pending = {agent: self.session.get(agent_status_key(agent, self.run), timeout=ANSWER_S) for agent in agents}
+        pending = {agent: self.fleet.send(agent_status_key(agent, self.run), b"", ANSWER_S) for agent in agents}
         answered = set()
-        for agent, replies in pending.items():
-            for reply in replies:
+        for agent, sent in pending.items():
+            for payload, _ in self.fleet.replies(sent):
                 try:
-                    status = decode(RunStatus, reply.ok.payload.to_bytes()) if reply.ok is not None else None
+                    status = decode(RunStatus, payload) if payload is not None else None
                 except ValueError:
                     continue
                 if status is not None:
@@ -187,9 +228,8 @@ class Placed:
         """Send `request` to every agent of the run at once and wait for their answers. What they say
         does not matter: one gone or deaf has its services stop with this session's token, or with their peers."""
         agents = {self.at[service] for service in self.started} - self.gone
-        for replies in [self.session.get(agent_key(agent, "stop"), payload=encode(request), timeout=ANSWER_S)
-                        for agent in agents]:
-            list(replies)
+        for sent in [self.fleet.send(agent_key(agent, "stop"), encode(request), ANSWER_S) for agent in agents]:
+            self.fleet.replies(sent)
 
     def stop(self) -> None:
         """Ask the agents to stop the run's services (the recorder finalises its log), and wait
@@ -208,7 +248,7 @@ class Placed:
         try:
             with open(part, "wb") as out:
                 while offset < size:
-                    chunk = ask(self.session, agent_log_key(agent, self.run), Fetch(offset=offset), LogChunk)
+                    chunk = ask(self.fleet, agent_log_key(agent, self.run), Fetch(offset=offset), LogChunk)
                     if chunk.offset != offset or (not chunk.data and chunk.size > offset):
                         raise LaunchError(f"asked for byte {offset}, got {len(chunk.data)} from byte {chunk.offset}")
                     out.write(chunk.data)
@@ -233,11 +273,11 @@ class Placed:
         self._watch.undeclare()
 
 
-def run_placed(scenario: Scenario, wanted: dict[str, str], out_dir: Path, config: zenoh.Config,
+def run_placed(scenario: Scenario, wanted: dict[str, str], out_dir: Path, config: zenoh.Config, fleet_key: bytes,
                progress: bool = True, run_id: str | None = None, peer_timeout: float = PEER_TIMEOUT_S,
                rt_priority: int | None = None) -> dict:
     """Run `scenario` with its services on the agents `wanted` selects (service → name or
-    label=value; the others where place puts them), over the Zenoh of `config`: what
+    label=value; the others where place puts them), over the Zenoh of `config`, asking them with `fleet_key`: what
     ctm.apps.launch.run_distributed returns, plus `placement` (service → agent). PlacementError before
     anything runs when an agent is not there or refuses; LaunchError when the run left no log here."""
     import zenoh
@@ -252,8 +292,9 @@ def run_placed(scenario: Scenario, wanted: dict[str, str], out_dir: Path, config
         raise LaunchError(f"cannot reach the agents' network: {err}") from None
     with session:
         token = session.liveliness().declare_token(launcher_token(run_id))
-        agents = agents_on(session, [selector for selector in wanted.values() if "=" not in selector])
-        placed = Placed(session, run_id, scenario, place(wanted, agents, ctm.__version__, SCHEMA_HASH),
+        fleet = Fleet(session, fleet_key)
+        agents = agents_on(fleet, [selector for selector in wanted.values() if "=" not in selector])
+        placed = Placed(fleet, run_id, scenario, place(wanted, agents, ctm.__version__, SCHEMA_HASH),
                         rt_priority, peer_timeout)
         kept = False  # a log that did not come back stays with its agent
         try:

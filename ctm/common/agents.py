@@ -22,7 +22,7 @@ from typing import Annotated, Literal, Sequence
 import msgspec
 from msgspec import Meta
 
-from ctm.common.auth import KEY_BYTES
+from ctm.common.fleet import SEALED_KEY_BYTES
 from ctm.common.keys import SERVICES
 from ctm.common.messages import Codec
 from ctm.common.scenario import ScenarioError, load_table
@@ -57,12 +57,13 @@ class AgentInfo(msgspec.Struct, frozen=True, kw_only=True):
 
 class Start(Request):
     """Start one service of a run: the resolved scenario (JSON, as `ctm/<run>/scenario` gives it),
-    the run's key, and the requester's ctm version and schema hash (an agent of another refuses)."""
+    the run's key sealed to the agent (common/fleet.py), and the requester's ctm version and schema
+    hash (an agent of another refuses)."""
 
     run: str
     service: Service
     scenario: bytes
-    key: Annotated[bytes, Meta(min_length=KEY_BYTES, max_length=KEY_BYTES)]
+    sealed_key: Annotated[bytes, Meta(min_length=SEALED_KEY_BYTES, max_length=SEALED_KEY_BYTES)]
     version: str
     schema: str
     peer_timeout: Annotated[float, Meta(gt=0.0, le=3600.0)] = 30.0

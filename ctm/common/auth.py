@@ -84,21 +84,35 @@ def seal(key: bytes, channel: str, sender: str, counter: int, payload: bytes) ->
 def verify(key: bytes, channel: str, payload: bytes, attachment: bytes | None) -> Origin | None:
     """The Origin of `payload` received on `channel`, if `attachment` is its seal under `key`; else
     None (constant-time comparison of the tag)."""
-    if attachment is None or len(attachment) <= TAG_BYTES + COUNTER_BYTES:
-        return None
-    packed, sender_bytes = attachment[TAG_BYTES:TAG_BYTES + COUNTER_BYTES], attachment[TAG_BYTES + COUNTER_BYTES:]
-    try:
-        sender = sender_bytes.decode()
-    except UnicodeDecodeError:
-        return None
-    if "\0" in sender:
-        return None
-    hasher = _hasher(key, channel, sender)
-    hasher.update(packed)
-    hasher.update(payload)
-    if not hmac.compare_digest(hasher.digest(), attachment[:TAG_BYTES]):
-        return None
-    return Origin(sender, int.from_bytes(packed, "big"))
+    return Verifier(key).verify(channel, payload, attachment)
+
+
+class Verifier:
+    """`verify` for one key, with the keyed hash of each channel and sender prepared once: a
+    receiver checks every message of a run's few channels and senders."""
+
+    def __init__(self, key: bytes) -> None:
+        self.key = key
+        self._prefixes: dict[tuple[str, str], object] = {}
+
+    def verify(self, channel: str, payload: bytes, attachment: bytes | None) -> Origin | None:
+        if attachment is None or len(attachment) <= TAG_BYTES + COUNTER_BYTES:
+            return None
+        packed, sender_bytes = attachment[TAG_BYTES:TAG_BYTES + COUNTER_BYTES], attachment[TAG_BYTES + COUNTER_BYTES:]
+        try:
+            sender = sender_bytes.decode()
+        except UnicodeDecodeError:
+            return None
+        if "\0" in sender:
+            return None
+        prefix = self._prefixes.get((channel, sender)) or _hasher(self.key, channel, sender)
+        hasher = prefix.copy()
+        hasher.update(packed)
+        hasher.update(payload)
+        if not hmac.compare_digest(hasher.digest(), attachment[:TAG_BYTES]):
+            return None
+        self._prefixes.setdefault((channel, sender), prefix)  # only what the key proved: a run's few channels and senders
+        return Origin(sender, int.from_bytes(packed, "big"))
 
 
 class Freshness:

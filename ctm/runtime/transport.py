@@ -31,7 +31,7 @@ from typing import Callable, Iterator, Sequence
 import msgspec
 import zenoh
 
-from ctm.common.auth import COUNTER_BYTES, Freshness, Origin, Sealer, new_nonce, seal, verify
+from ctm.common.auth import COUNTER_BYTES, Freshness, Origin, Sealer, Verifier, new_nonce, seal, verify
 from ctm.common.keys import data_keys, parse_token, scenario_key, token_key, tokens_of_run
 from ctm.common.messages import CODECS, SCHEMA_HASH, Event
 from ctm.common.scenario import Scenario, ScenarioMismatch, differences, from_json, scenario_hash, to_json
@@ -93,6 +93,7 @@ class Node:
                  scenario: Scenario | None) -> None:
         self.session = session
         self.key = key  # None: nothing signed, everything taken as authentic (tests, tools)
+        self._verifier = None if key is None else Verifier(key)
         self.scenario = scenario  # None: a tool that is not part of the run's experiment
         self.service = service
         self.run = run
@@ -126,7 +127,7 @@ class Node:
         received = time.perf_counter_ns()
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         attachment = None if sample.attachment is None else sample.attachment.to_bytes()
-        origin = UNSIGNED if self.key is None else verify(self.key, key, payload, attachment)
+        origin = UNSIGNED if self._verifier is None else self._verifier.verify(key, payload, attachment)
         self.inbox.put((self._kind_of.get(key, key), payload, received, origin))
 
     def _on_token(self, sample: zenoh.Sample) -> None:

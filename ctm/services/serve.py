@@ -40,6 +40,9 @@ TimeoutOpt = Annotated[float, typer.Option("--peer-timeout", help="seconds to wa
 KeyOpt = Annotated[Optional[Path], typer.Option(
     "--key-file", envvar="CTM_KEY_FILE", help="the run's secret key: the same file for its plant, controller and "
                                               "recorder (`ctm key --run RUN --out FILE` makes one)")]
+FleetKeyOpt = Annotated[Optional[Path], typer.Option(
+    "--fleet-key", envvar="CTM_FLEET_KEY", help="the fleet credential the agents hold (`ctm fleet-key`), "
+                                                "which every request to them proves")]
 DriveOpt = Annotated[Optional[str], typer.Option(
     "--drive", help="the drive behind the gateway: a name from `ctm drives`, or module:Class (sets plant.drive)")]
 PriorityOpt = Annotated[int, typer.Option("--rt-priority", min=0, max=99,

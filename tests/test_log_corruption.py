@@ -113,12 +113,13 @@ def test_the_last_chunk_lost_is_all_ticks_from_its_first_on(log: Path, tmp_path:
     assert ticks(bad) == set(range(first))
 
 
-def rewritten(log: Path, out: Path, replace: dict[tuple[str, int], bytes]) -> Path:
+def rewritten(log: Path, out: Path, replace: dict[tuple[str, int], bytes], scenario=None) -> Path:
     """The log written again by LogWriter, message for message (ctm's own: the reader leaves the views
-    alone), some messages' bytes replaced: by (topic, index on its channel)."""
+    alone), some messages' bytes replaced: by (topic, index on its channel); with `scenario`, that
+    one in its metadata instead of the run's."""
     kinds = {topic(kind): kind for kind in MESSAGES}
     original = read_log(log)
-    writer = LogWriter(out, original.trace.scenario, original.run_id)
+    writer = LogWriter(out, scenario or original.trace.scenario, original.run_id)
     with open(log, "rb") as f:
         for _, channel, message in make_reader(f).iter_messages(topics=list(kinds), log_time_order=False):
             data = replace.get((channel.topic, message.sequence), message.data)
@@ -226,3 +227,15 @@ def test_a_resumed_campaign_sets_a_damaged_log_aside_to_run_it_again(log: Path, 
     assert reuse(run, tmp_path, console) is None and path.exists()  # interrupted: run again, as before, silently
     path.write_bytes(log.read_bytes())
     assert reuse(run, tmp_path, console).status == "reused" and len(console.file.getvalue().splitlines()) == 1
+
+
+@pytest.mark.parametrize("edit, said", [
+    (("paper-panda6", ["duration=1"]), "the scenario says robot panda6 with 6 joints, the messages have 2"),
+    (("paper-2link", ["duration=3"]), "the plant's end Event counts 1000 ticks, the scenario has 3000"),
+    (("paper-2link", ["duration=1", "clock.rate=500"]), "the scenario's period is 0.002 s, but tick 999 of the "
+                                                         "messages is at t = 0.999 s"),
+], ids=["robot", "duration", "rate"])
+def test_metadata_edited_to_another_scenario_is_one_line_and_exit_2(log: Path, tmp_path: Path, edit, said) -> None:
+    edited = rewritten(log, tmp_path / "edited.mcap", {}, load_scenario(*edit))
+    ran = CliRunner().invoke(app, ["evaluate", str(edited)])
+    assert ran.exit_code == 2 and ran.stderr == f"error: {edited}: {said}: the metadata was edited, or is another run's\n"

@@ -129,6 +129,17 @@ def test_outcomes_follow_the_closing_event_the_watchdog_and_the_thresholds() -> 
     assert "truncated after 7 ticks" in verdict(scenario, [], 7, 0.0, False).reason
 
 
+def test_a_log_missing_ticks_is_never_ok_and_says_how_many() -> None:
+    scenario = load_scenario("paper-2link", ["duration=2"])
+    end = {"source": "plant", "kind": "end", "seq": 2000, "counts": {}}
+    lagging = verdict(scenario, [end], 223, 0.0, True)
+    assert (lagging.outcome, lagging.reason) == ("degraded", "the log holds 223 of the 2000 ticks the plant ran "
+                                                             "(1777 missing: the recorder did not receive or keep them)")
+    aborted = {"source": "plant", "kind": "aborted", "seq": 1500, "detail": "stopped by a signal"}
+    assert verdict(scenario, [aborted], 223, 0.0, True).reason == (
+        "the plant aborted the run at tick 1500: stopped by a signal (the log holds 223 of its ticks)")
+
+
 def test_a_router_killed_mid_run_is_called_the_link_in_the_log_and_the_services_messages(tmp_path: Path) -> None:
     """Through a router, all three services lose their links at once: they say it is the link, and
     the recorder's log says so too; `ctm evaluate` calls the run aborted, with that reason."""

@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from ctm.common.metrics import evaluate
+from ctm.common.metrics import evaluate, mismatch
 from ctm.common.statistics import flatten
 from ctm.runtime.log import Log, LogError, read_log
 from ctm.apps.tables import ROWS
@@ -22,8 +22,11 @@ TIMING = (("deadline_misses", "misses"), ("rtt_us.p50", "RTT p50 [µs]"), ("rtt_
 
 def evaluate_log(path: Path, steady_window: float | None = None) -> tuple[dict, Log]:
     """The metrics of the run in `path` (plus "mcap", "warning" when it is truncated and "problems" when it
-    is damaged: the metrics are then those of what could be read)."""
+    is damaged: the metrics are then those of what could be read); LogError when its metadata's
+    scenario cannot be the one its messages were made with."""
     log = read_log(path)
+    if why := mismatch(log.trace):
+        raise LogError(f"{path}: {why}")
     result = evaluate(log.trace, steady_window, log.complete) | {"mcap": str(path)}
     if not log.complete:
         result["warning"] = log.warning

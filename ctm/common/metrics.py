@@ -50,6 +50,27 @@ def scenario_reference(trace: Trace) -> np.ndarray:
     return reference.table(trace.t)[0]
 
 
+def mismatch(trace: Trace) -> str:
+    """Why the scenario a log's metadata holds cannot be the one its messages were made with ("" if
+    it can): the joints, the period, or the ticks of the plant's end Event differ."""
+    from ctm.common.setup import robot_of
+
+    scenario = trace.scenario
+    dof = robot_of(scenario).dof
+    if trace.q.shape[1] != dof:
+        return (f"the scenario says robot {scenario.robot} with {dof} joints, the messages have {trace.q.shape[1]}: "
+                "the metadata was edited, or is another run's")
+    if not np.allclose(trace.t, trace.seq * scenario.period, rtol=0.0, atol=1e-9):
+        tick = int(trace.seq[np.argmax(np.abs(trace.t - trace.seq * scenario.period))])
+        return (f"the scenario's period is {scenario.period:g} s, but tick {tick} of the messages is at "
+                f"t = {trace.t[trace.seq == tick][0]:g} s: the metadata was edited, or is another run's")
+    closing = closing_event(trace.events)
+    if closing is not None and closing.get("kind") == "end" and closing.get("seq") != scenario.steps:
+        return (f"the plant's end Event counts {closing.get('seq')} ticks, the scenario has {scenario.steps}: the "
+                "metadata was edited, or is another run's")
+    return ""
+
+
 def evaluate(trace: Trace, steady_window: float | None = None, complete: bool = True) -> dict:
     """The metrics of a run, scored against the scenario's reference, with its outcome (a log that
     is not `complete` was cut short)."""

@@ -3,9 +3,10 @@
 - aborted: the plant's `aborted` Event (a peer, the link or the drive was lost, or a signal
   stopped it), or no closing Event at all (the recorder stopped first, the log is truncated);
 - safe-state: the watchdog tripped (even if the run was re-armed afterwards);
-- degraded: the run went to its end, but its deadline misses or clamped Torques per tick, or its
-  rejected and forged Torques, are above the scenario's `[outcome]` thresholds, or the controller
-  tracked another reference than the scenario's;
+- degraded: the run went to its end, but the log holds fewer ticks than the plant's end Event
+  counts (the recorder lost some: the count says how many), or its deadline misses or clamped
+  Torques per tick, or its rejected and forged Torques, are above the scenario's `[outcome]`
+  thresholds, or the controller tracked another reference than the scenario's;
 - ok: none of these.
 """
 
@@ -44,6 +45,9 @@ def verdict(scenario: Scenario, events: list[dict], ticks_logged: int, departure
                                      f"{trip.get('seq', '?')}: {trip.get('detail', '')})")
     limits = scenario.outcome
     reasons = []
+    if ticks_logged < ticks:
+        reasons.append(f"the log holds {ticks_logged} of the {ticks} ticks the plant ran ({ticks - ticks_logged} "
+                       "missing: the recorder did not receive or keep them)")
     if counts.get("missed", 0) / ticks > limits.max_miss_share:
         reasons.append(f"{counts['missed']} deadline misses in {ticks} ticks ({100 * counts['missed'] / ticks:.2f} %, "
                        f"above outcome.max_miss_share = {100 * limits.max_miss_share:g} %)")
@@ -62,7 +66,8 @@ def verdict(scenario: Scenario, events: list[dict], ticks_logged: int, departure
 
 def aborted_reason(closing: dict | None, events: list[dict], ticks_logged: int, complete: bool) -> str:
     if closing is not None:
-        return f"the plant aborted the run at tick {closing.get('seq')}: {closing.get('detail', '')}"
+        held = f" (the log holds {ticks_logged} of its ticks)" if ticks_logged < closing.get("seq", 0) else ""
+        return f"the plant aborted the run at tick {closing.get('seq')}: {closing.get('detail', '')}{held}"
     noted = [e for e in events if e.get("source") == "recorder" and e.get("kind") == "aborted"]
     if noted:
         return f"the recorder finalised the log before the plant ended the run: {noted[-1].get('detail', '')}"

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from ctm.common.auth import TAG_BYTES, Freshness, Origin, RunKeyError, Sealer, new_key, parse_key, seal, verify
-from ctm.common.scenario import load_scenario
-from ctm.apps.launch import free_port, run_distributed
+from ctm.common.scenario import load_scenario, to_json
+from ctm.apps.launch import Services, commands, free_port, run_distributed
 from ctm.runtime.log import read_log
 from ctm.runtime.runkey import read_key, write_key
+from test_services import write_key_file
 
 RUN = "forged"
 TESTS = Path(__file__).resolve().parent
@@ -72,6 +73,8 @@ def realtime_run(tmp_path: Path, forger: bool) -> tuple[dict, int]:
     return result, 0 if attack is None else int(attack.communicate(timeout=30)[0])
 
 
+@pytest.mark.processes
+@pytest.mark.realtime
 def test_a_forger_answering_every_state_at_1_khz_is_counted_and_never_applied(tmp_path: Path) -> None:
     clean, _ = realtime_run(tmp_path / "clean", forger=False)
     attacked, sent = realtime_run(tmp_path / "attacked", forger=True)
@@ -89,3 +92,25 @@ def test_a_forger_answering_every_state_at_1_khz_is_counted_and_never_applied(tm
     recorder = " ".join(e["detail"] for e in log.events if e["source"] == "recorder" and e["kind"] == "forged")
     assert "torque" in recorder and "event" in recorder  # the log tells them from the run's own
     assert max(np.abs(log.trace.tau).max(axis=0)) < 50.0  # /torque holds the controller's only
+
+
+@pytest.mark.processes
+def test_a_controller_holding_another_key_is_named_and_nothing_runs(tmp_path: Path) -> None:
+    """The controller's key file is another run key for the same run id: the plant says at the
+    handshake whose token fails the run key and, at its peer timeout, that no controller proved it."""
+    spec, endpoint = tmp_path / "scenario.json", f"tcp/127.0.0.1:{free_port()}"
+    spec.write_bytes(to_json(load_scenario("paper-2link", ["duration=1"])))
+    right, wrong = write_key_file(tmp_path / "right", RUN), write_key_file(tmp_path / "wrong", RUN)
+    argv = commands(spec, RUN, tmp_path / "run.mcap", endpoint, 5.0, right)
+    argv["controller"] = [str(wrong) if arg == str(right) else arg for arg in argv["controller"]]
+    services = Services(argv, tmp_path)
+    try:
+        codes = {name: proc.wait(timeout=120) for name, proc in services.procs.items()}
+    finally:
+        services.stop()
+    assert codes == {"plant": 1, "controller": 1, "recorder": 1}
+    plant = services.stderr["plant"].read_text()
+    assert "plant: ignored the controller token ctm/alive/controller/forged/" in plant
+    assert (f"no controller and no recorder for run {RUN} within 5 s: a controller's token was ignored: its "
+            "handshake reply fails its authenticator: does the controller hold this run's key?") in plant
+    assert not (tmp_path / "run.mcap").exists()  # nothing ran: no tick was ever driven by that controller

@@ -237,6 +237,7 @@ def agents(
 
     from ctm.common.agents import describe
     from ctm.apps.placement import Fleet, agents_on
+    from ctm.runtime.zconfig import unseen_hint
 
     fleet = fleet_of(fleet_key)
     try:
@@ -245,11 +246,13 @@ def agents(
         fail(f"cannot reach the agents' network: {err}", code=1)
     with session:
         found = agents_on(Fleet(session, fleet))
+        hint = "" if found else unseen_hint(session, json.loads(zenoh_options(connect, listen, config).get_json("mode")))
     if as_json:
         print(json.dumps([msgspec.to_builtins(agent) for agent in found]))
         return
     if not found:
-        console.print(describe(found), highlight=False)
+        console.print(describe(found) + (f"; this command has {hint}" if hint else ""), highlight=False,
+                      soft_wrap=True)
         return
     table = Table("name", "labels", "host", "ctm", "cores", "load", "services")
     for agent in found:

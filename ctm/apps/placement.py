@@ -18,6 +18,7 @@ read their answers, and the run key goes to each agent sealed to it.
 from __future__ import annotations
 
 import hashlib
+import json
 import threading
 import time
 from pathlib import Path
@@ -35,6 +36,7 @@ from ctm.common.keys import SERVICES, agent_key, agent_log_key, agent_status_key
 from ctm.common.messages import SCHEMA_HASH
 from ctm.common.scenario import Scenario, to_json
 from ctm.common.setup import validate
+from ctm.runtime.zconfig import unseen_hint
 from ctm.apps.launch import (PEER_TIMEOUT_S, LaunchError, check_output, failure_report, new_run_id, outcome,
                         supervised)
 
@@ -294,6 +296,8 @@ def run_placed(scenario: Scenario, wanted: dict[str, str], out_dir: Path, config
         token = session.liveliness().declare_token(launcher_token(run_id))
         fleet = Fleet(session, fleet_key)
         agents = agents_on(fleet, [selector for selector in wanted.values() if "=" not in selector])
+        if not agents and (hint := unseen_hint(session, json.loads(config.get_json("mode")))):
+            raise PlacementError(f"no agent is on the network: this command has {hint}")
         placed = Placed(fleet, run_id, scenario, place(wanted, agents, ctm.__version__, SCHEMA_HASH),
                         rt_priority, peer_timeout)
         kept = False  # a log that did not come back stays with its agent

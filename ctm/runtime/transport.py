@@ -19,6 +19,7 @@ an exception that carries the message to print.
 from __future__ import annotations
 
 import gc
+import json
 import math
 import queue
 import sys
@@ -36,7 +37,7 @@ from ctm.common.keys import data_keys, parse_token, scenario_key, token_key, tok
 from ctm.common.messages import CODECS, SCHEMA_HASH, Event
 from ctm.common.scenario import Scenario, ScenarioMismatch, differences, from_json, scenario_hash, to_json
 from ctm.runtime.signals import on_stop_signals
-from ctm.runtime.zconfig import EMBEDDED, zenoh_config  # noqa: F401  (the services' one way to a config)
+from ctm.runtime.zconfig import EMBEDDED, unseen_hint, zenoh_config  # noqa: F401  (the services' one way to a config)
 
 ALIVE = "alive"  # inbox tag of a liveliness change, beside the message kinds
 QUERY = "query"  # inbox tag of a query to one of the node's queryables: (QUERY, query, its key expression)
@@ -112,6 +113,7 @@ class Node:
         self.freshness = Freshness()
         self.replayed: Counter[str] = Counter()  # message kind → replays dropped
         self.routed = False  # the run's services reach this one through a router
+        self.zenoh_mode = "peer"  # the session's Zenoh mode (open_node sets it from the config)
         self.required: frozenset[str] = frozenset()
         self.stopping = False
         self._held: deque[Received] = deque()
@@ -382,7 +384,8 @@ class Node:
                 refused = "; ".join(f"a {service}'s token was ignored: {self.refused[service]}"
                                     for service in missing if service in self.refused)
                 raise PeerError(f"no {' and no '.join(missing)} for run {self.run} within {timeout:g} s: " + (
-                    refused or "is it running, with the same --run and reachable endpoints?"))
+                    refused or unseen_hint(self.session, self.zenoh_mode)
+                    or "is it running, with the same --run and reachable endpoints?"))
             item = self._take(deadline)
             if item is not None:
                 self._held.append(item)
@@ -429,6 +432,7 @@ def open_node(service: str, run: str, mode: str, config: zenoh.Config, key: byte
     try:
         with zenoh.open(config) as session:
             node = Node(session, service, run, mode, key, scenario)
+            node.zenoh_mode = json.loads(config.get_json("mode"))
 
             def stop(_signum: int, _frame: object) -> None:
                 node.stopping = True

@@ -47,3 +47,18 @@ def zenoh_config(connect: Sequence[str] = (), listen: Sequence[str] = (), file: 
     if listen:
         config.insert_json5("listen/endpoints", json.dumps(list(listen)))
     return config
+
+
+def unseen_hint(session: zenoh.Session, mode: str) -> str:
+    """Why this session may see nothing of the others, from its links ("" if its links explain nothing):
+    none at all, or a peer's links to routers only (through a router, peers do not reach each other;
+    clients and peers reach its clients)."""
+    info = session.info
+    routers, peers = list(info.routers_zid()), list(info.peers_zid())
+    if not routers and not peers:
+        return ("no Zenoh link at all: does anything listen at the --connect endpoints, or connect to the --listen "
+                "ones?")
+    if routers and not peers and mode == "peer":
+        return ("a Zenoh peer linked to a router only, and through a router peers do not reach each other: give "
+                "it a client config (deploy/*.json5, mode client) or --listen where the others can connect")
+    return ""

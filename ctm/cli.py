@@ -246,7 +246,8 @@ def agents(
         fail(f"cannot reach the agents' network: {err}", code=1)
     with session:
         found = agents_on(Fleet(session, fleet))
-        hint = "" if found else unseen_hint(session, json.loads(zenoh_options(connect, listen, config).get_json("mode")))
+        mode = json.loads(zenoh_options(connect, listen, config).get_json("mode"))
+        hint = "" if found else unseen_hint(session, mode)
     if as_json:
         print(json.dumps([msgspec.to_builtins(agent) for agent in found]))
         return
@@ -314,7 +315,8 @@ def drives(as_json: Annotated[bool, typer.Option("--json", help="print a JSON li
 
 @app.command()
 def key(out: Annotated[Path, typer.Option(help="the key file to write (readable by you only)")],
-        run_id: Annotated[str, typer.Option("--run", help="the run the key is for: services of another run refuse it")]) -> None:
+        run_id: Annotated[str, typer.Option("--run", help="the run the key is for: another run's services refuse it")]
+        ) -> None:
     """Make a run key for one run: give the same file to its plant, controller and recorder
     (`--key-file`), which then accept only each other's messages. `ctm run` makes one per run by itself."""
     from ctm.common.keys import KeyExprError, check_run_id

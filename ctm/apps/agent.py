@@ -442,7 +442,7 @@ def command(
         "--fleet-key", envvar="CTM_FLEET_KEY", help="the fleet credential its operators hold (`ctm fleet-key`): "
                                                     "every request must prove it")] = None,
     allow_drive: Annotated[Optional[list[str]], typer.Option(
-        "--allow-drive", help="a module:Class drive this agent may load, repeatable (registered drives always)")] = None,
+        "--allow-drive", help="a module:Class drive this agent may load, repeatable (registered ones always)")] = None,
 ) -> None:
     """Start services of runs on this machine when `ctm run --on` asks: one agent per machine.
 

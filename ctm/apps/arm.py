@@ -29,8 +29,8 @@ UNSEALED_S = 1.0
 
 def parser() -> argparse.ArgumentParser:
     parse = argparse.ArgumentParser(
-        prog="ctm arm", description="Re-arm a run's plant after its watchdog tripped, proving the run's key. "
-                                    "Exits 0 once re-armed, 1 if the plant did not re-arm or did not answer, 2 for bad input.")
+        prog="ctm arm", description="Re-arm a run's plant after its watchdog tripped, proving the run's key. Exits 0 "
+                                    "once re-armed, 1 if the plant did not re-arm or did not answer, 2 for bad input.")
     parse.add_argument("run", metavar="RUN", help="the run id whose plant should leave its safe state")
     parse.add_argument("--key-file", type=Path, default=os.environ.get("CTM_KEY_FILE"),
                        help="the run's key file (default: $CTM_KEY_FILE)")

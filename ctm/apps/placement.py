@@ -22,7 +22,7 @@ import json
 import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Iterator, Sequence
 
 import msgspec
 from rich.console import Console
@@ -71,28 +71,32 @@ class Fleet:
             return self.counter, self.session.get(key, payload=payload, timeout=timeout,
                                                   attachment=seal(self.key, key, self.sender, self.counter, payload))
 
-    def replies(self, sent: tuple[int, object]) -> list[tuple[bytes | None, str]]:
-        """(payload, "") of each reply the agent sealed for this query, (None, its text) of each refusal;
-        a reply that is not sealed so is left out."""
+    def replies(self, sent: tuple[int, object]) -> Iterator[tuple[bytes | None, str]]:
+        """(payload, "") of each reply the agent sealed for this query, (None, its text) of each refusal
+        (error replies cannot be sealed: anyone can make one), as they come; a reply that is not
+        sealed for this query is left out."""
         counter, replies = sent
-        found = []
         for reply in replies:
             if reply.ok is None:
-                found.append((None, reply.err.payload.to_bytes().decode(errors="replace")))
+                yield None, reply.err.payload.to_bytes().decode(errors="replace")
                 continue
-            payload = decrypt(self.fleet, reply.ok.payload.to_bytes(), reply_associated(str(reply.ok.key_expr), counter))
+            associated = reply_associated(str(reply.ok.key_expr), counter)
+            payload = decrypt(self.fleet, reply.ok.payload.to_bytes(), associated)
             if payload is not None:
-                found.append((payload, ""))
-        return found
+                yield payload, ""
 
 
 def ask(fleet: Fleet, key: str, request: msgspec.Struct | None, reply: type[msgspec.Struct],
         timeout: float = ANSWER_S) -> msgspec.Struct:
-    """The reply to one request; PlacementError with the agent's reason if it refused, NoAnswer if it said nothing."""
+    """The reply to one request; PlacementError with the agent's reason if it refused, NoAnswer if it
+    said nothing. A sealed answer wins over any refusal: a stranger can make those."""
+    refused = ""
     for payload, refusal in fleet.replies(fleet.send(key, b"" if request is None else encode(request), timeout)):
         if payload is not None:
             return decode(reply, payload)
-        raise PlacementError(refusal)
+        refused = refused or refusal
+    if refused:
+        raise PlacementError(refused)
     raise NoAnswer(f"no answer on {key} within {timeout:g} s (sealed with this fleet key)")
 
 
@@ -231,7 +235,7 @@ class Placed:
         does not matter: one gone or deaf has its services stop with this session's token, or with their peers."""
         agents = {self.at[service] for service in self.started} - self.gone
         for sent in [self.fleet.send(agent_key(agent, "stop"), encode(request), ANSWER_S) for agent in agents]:
-            self.fleet.replies(sent)
+            list(self.fleet.replies(sent))
 
     def stop(self) -> None:
         """Ask the agents to stop the run's services (the recorder finalises its log), and wait

@@ -111,7 +111,7 @@ class Verifier:
         hasher.update(payload)
         if not hmac.compare_digest(hasher.digest(), attachment[:TAG_BYTES]):
             return None
-        self._prefixes.setdefault((channel, sender), prefix)  # only what the key proved: a run's few channels and senders
+        self._prefixes.setdefault((channel, sender), prefix)  # only what the key proved: a run's few senders
         return Origin(sender, int.from_bytes(packed, "big"))
 
 

@@ -62,8 +62,8 @@ def scenario_of(source: str, sets: list[str] | None) -> Scenario:
 
 def run_key(path: Path | None, run: str) -> bytes:
     if path is None:
-        raise RunKeyError(f"no key for run {run}: give --key-file FILE (or set CTM_KEY_FILE); `ctm key --run RUN --out FILE` "
-                          "makes one, and the same file goes to the run's plant, controller and recorder")
+        raise RunKeyError(f"no key for run {run}: give --key-file FILE (or set CTM_KEY_FILE); `ctm key --run {run} "
+                          "--out FILE` makes one, and the same file goes to the run's plant, controller and recorder")
     return read_key(path, run)
 
 

@@ -158,7 +158,8 @@ class Rearm:
         if self.ended:
             return self._answer(query, origin.counter, False, f"the run is over (ended at tick {plant.k})")
         if gateway is None or not gateway.safe:
-            return self._answer(query, origin.counter, False, f"not in the safe state (tick {plant.k}): nothing to re-arm")
+            return self._answer(query, origin.counter, False,
+                                f"not in the safe state (tick {plant.k}): nothing to re-arm")
         plant.drive.enable()
         gateway.rearm()
         self.out.events(plant.t, plant.k, [("rearmed", f"re-armed at tick {plant.k}, asked by {who}")])

@@ -89,7 +89,7 @@ def agents_on_hosts(root: Path) -> Iterator[Star]:
 
 
 @pytest.fixture(scope="module")
-def hosts(tmp_path_factory) -> Iterator[tuple[Star, Path]]:
+def hosts(tmp_path_factory, fleet_key: bytes) -> Iterator[tuple[Star, Path]]:
     root = tmp_path_factory.mktemp("hosts")
     with agents_on_hosts(root) as net:
         yield net, root

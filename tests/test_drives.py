@@ -115,7 +115,7 @@ def test_what_a_drive_cannot_do_is_refused_naming_the_drive_and_the_method(tmp_p
 
 
 def test_a_plant_whose_drive_has_other_joints_refuses_before_tick_0(tmp_path: Path) -> None:
-    write_key(tmp_path / "run.key")
+    write_key(tmp_path / "run.key", "three")
     out = ctm("serve", "plant", "paper-2link", "--run", "three", "--set", "clock.mode=realtime",
               "--drive", "toy_drives:ThreeJoints", "--peer-timeout", "1", "--key-file", str(tmp_path / "run.key"))
     assert out.returncode == 2

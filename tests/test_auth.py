@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -10,10 +11,12 @@ import numpy as np
 import pytest
 
 from ctm.common.auth import TAG_BYTES, Freshness, Origin, RunKeyError, Sealer, new_key, parse_key, seal, verify
+from ctm.common.messages import CODECS, Torque
 from ctm.common.scenario import load_scenario, to_json
 from ctm.apps.launch import Services, commands, free_port, run_distributed
 from ctm.runtime.log import read_log
 from ctm.runtime.runkey import read_key, write_key
+from ctm.runtime.transport import open_node, zenoh_config
 from test_services import write_key_file
 
 RUN = "forged"
@@ -114,3 +117,40 @@ def test_a_controller_holding_another_key_is_named_and_nothing_runs(tmp_path: Pa
     assert (f"no controller and no recorder for run {RUN} within 5 s: a controller's token was ignored: its "
             "handshake reply fails its authenticator: does the controller hold this run's key?") in plant
     assert not (tmp_path / "run.mcap").exists()  # nothing ran: no tick was ever driven by that controller
+
+
+@pytest.mark.processes
+def test_a_controller_whose_torques_all_fail_their_seal_is_named_and_the_log_says_so(tmp_path: Path) -> None:
+    """A controller that proves the run key at the handshake but seals its Torques with another (a
+    controller written elsewhere, sealing wrongly): the plant aborts the run within a second naming
+    the key, and `ctm evaluate` of the log gives that outcome."""
+    scenario = load_scenario("paper-2link", ["duration=5"])
+    spec, endpoint, mcap = tmp_path / "scenario.json", f"tcp/127.0.0.1:{free_port()}", tmp_path / "run.mcap"
+    spec.write_bytes(to_json(scenario))
+    key_file = write_key_file(tmp_path, RUN)
+    argv = commands(spec, RUN, mcap, endpoint, 30.0, key_file)
+    services = Services({name: argv[name] for name in ("plant", "recorder")}, tmp_path)
+    wrong = Sealer(new_key(), f"ctm/{RUN}/torque", "controller")
+    try:
+        with open_node("controller", RUN, "lockstep", zenoh_config(connect=[endpoint], env={}),
+                       read_key(key_file, RUN), scenario) as node:
+            node.subscribe(node.keys["state"])
+            node.announce()
+            node.wait_for(["plant"], 60.0)
+            while services.procs["plant"].poll() is None:
+                item = node.next(0.2)
+                if item is not None and item[0] == "state":
+                    state = CODECS["state"].decode(item[1])
+                    torque = CODECS["torque"].encode(Torque(seq=state.seq, t=state.t, tau=[0.0, 0.0]))
+                    node.session.put(node.keys["torque"], torque, attachment=wrong.seal(torque))
+        codes = {name: proc.wait(timeout=60) for name, proc in services.procs.items()}
+    finally:
+        services.stop()
+    reason = (f"the controller's Torques fail their authenticator: does it hold the key of run {RUN}? "
+              "(1 Torque without a valid seal in 1 s, none with one)")
+    assert codes["plant"] == 1 and reason in services.stderr["plant"].read_text()
+    evaluated = subprocess.run([sys.executable, "-m", "ctm.cli", "evaluate", str(mcap), "--json"],
+                               capture_output=True, text=True, timeout=60)
+    result = json.loads(evaluated.stdout)
+    assert evaluated.returncode == 3 and result["outcome"] == "aborted", evaluated.stderr
+    assert result["reason"] == f"the plant aborted the run at tick 0: {reason}" and result["steps"] == 0

@@ -50,6 +50,21 @@ def scenario_reference(trace: Trace) -> np.ndarray:
     return reference.table(trace.t)[0]
 
 
+def no_ticks(trace: Trace, complete: bool) -> dict:
+    """A run that ended before its first tick had its Telemetry: no figure (NaN), its outcome and why."""
+    nan = [float("nan")] * trace.q.shape[1]
+    ruling = verdict(trace.scenario, trace.events, 0, 0.0, complete)
+    closing = closing_event(trace.events)
+    counts = gateway_counts(trace)
+    return {"scenario": trace.scenario.name, "method": trace.scenario.control.method, "mode": trace.scenario.clock.mode,
+            "steps": 0, **{metric: nan for metric in ("rms_tracking_error", "steady_state_error", "max_tracking_error",
+                                                      "rms_velocity_estimation_error", "rms_torque")},
+            "gateway": counts, "deadline_misses": counts["missed"], "watchdog_trips": counts["watchdog"],
+            "max_consecutive_misses": counts["max_consecutive_misses"], "outcome": ruling.outcome,
+            "reason": ruling.reason,
+            "closing": None if closing is None else {key: closing.get(key) for key in ("kind", "seq", "detail")}}
+
+
 def mismatch(trace: Trace) -> str:
     """Why the scenario a log's metadata holds cannot be the one its messages were made with ("" if
     it can): the joints, the period, or the ticks of the plant's end Event differ."""
@@ -74,6 +89,8 @@ def mismatch(trace: Trace) -> str:
 def evaluate(trace: Trace, steady_window: float | None = None, complete: bool = True) -> dict:
     """The metrics of a run, scored against the scenario's reference, with its outcome (a log that
     is not `complete` was cut short)."""
+    if not trace.ticks:
+        return no_ticks(trace, complete)
     window = trace.scenario.steady_window if steady_window is None else steady_window
     q_d = scenario_reference(trace)
     error = q_d - trace.q

@@ -59,27 +59,35 @@ class TraceBuilder:
             if message is not None:
                 table[message.seq] = message
 
+    def _dof(self) -> int:
+        from ctm.common.setup import robot_of  # the robot model: only for a run that has no State at all
+
+        return robot_of(self.scenario).dof
+
     def add_event(self, event: msgspec.Struct) -> None:
         self.events.append(msgspec.to_builtins(event))
 
-    def build(self) -> Trace:
-        """Ticks that have a State and Telemetry (and a Truth, if there is any truth at all)."""
+    def build(self, allow_empty: bool = False) -> Trace:
+        """Ticks that have a State and Telemetry (and a Truth, if there is any truth at all); with
+        `allow_empty`, a run that has none is a trace of no ticks (the run ended before its first)."""
         seqs = sorted(set(self.states) & set(self.telemetry))
         if self.truths:
             seqs = [s for s in seqs if s in self.truths]
-        if not seqs:
+        if not seqs and not allow_empty:
             raise ValueError("the run holds no tick with both a State and a Telemetry message")
+        dof = len(next(iter(self.states.values())).q) if self.states else self._dof()
 
         def stack(table: dict, attr: str) -> np.ndarray:
-            return np.array([getattr(table[s], attr) for s in seqs], dtype=float)
+            values = np.array([getattr(table[s], attr) for s in seqs], dtype=float)
+            return values if seqs else values.reshape(0, dof)
 
         truth = bool(self.truths)
-        rtt = np.array([np.nan if self.states[s].rtt_us is None else self.states[s].rtt_us for s in seqs])
-        last = self.states[seqs[-1]]
+        rtt = np.array([np.nan if self.states[s].rtt_us is None else self.states[s].rtt_us for s in seqs], dtype=float)
+        last_misses = self.states[seqs[-1]].misses if seqs else 0
         return Trace(
             scenario=self.scenario,
             seq=np.array(seqs),
-            t=stack(self.states, "t"),
+            t=np.array([self.states[s].t for s in seqs], dtype=float),
             q=stack(self.truths, "q") if truth else stack(self.states, "q"),
             dq=stack(self.truths, "dq") if truth else None,
             q_d=stack(self.telemetry, "q_d"),
@@ -92,7 +100,7 @@ class TraceBuilder:
             tau_applied=stack(self.truths, "tau_applied") if truth else None,
             tau_d=stack(self.truths, "tau_d") if truth else None,
             rtt_us=rtt,
-            safe=np.array([self.states[s].safe for s in seqs]),
-            misses=last.misses,
+            safe=np.array([self.states[s].safe for s in seqs], dtype=bool),
+            misses=last_misses,
             events=self.events,
         )

@@ -30,6 +30,7 @@ from mcap.writer import CompressionType, Writer
 from zstandard import ZstdError
 
 from ctm.common.messages import MESSAGES, SCHEMA_HASH, TICK_KINDS, json_schema_bytes
+from ctm.common.outcome import closing_event
 from ctm.common.scenario import Scenario, from_json, to_json
 from ctm.common.trace import Trace, TraceBuilder
 from ctm.runtime.views import VIEW_TOPICS, view_schema
@@ -334,13 +335,15 @@ class _Reading:
             else:
                 builder.add(**{kind: message})
         try:
-            trace = builder.build()
+            # A run the plant closed before any tick had its Telemetry is evaluated still: its outcome says why.
+            trace = builder.build(allow_empty=closing_event(builder.events) is not None)
         except ValueError as err:
             raise LogError(f"{self.path}: {err}", self.damage(steps=scenario.steps)) from None
         warning = ""
         if not self.finished:
-            warning = (f"{self.path}: log is truncated (the recorder did not finish it); read {trace.ticks} ticks "
-                       f"up to t = {trace.t[-1]:.3f} s of {scenario.duration:g} s")
+            upto = f" up to t = {trace.t[-1]:.3f} s" if trace.ticks else ""
+            warning = (f"{self.path}: log is truncated (the recorder did not finish it); read {trace.ticks} ticks"
+                       f"{upto} of {scenario.duration:g} s")
         return Log(trace, run.get("run_id", ""), run, self.counts, self.finished, warning, builder.events,
                    self.damage(set(trace.seq.tolist()), scenario.steps))
 

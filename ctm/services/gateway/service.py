@@ -47,6 +47,35 @@ FINISH_TIMEOUT_S = 30.0  # how long the plant waits for the recorder to finalise
 # A re-arm request is sealed with its wall-clock time (ns): one older than the newest taken, or this
 # far from the plant's clock, is a replay or stale, and refused.
 REARM_WINDOW_S = 30.0
+KEY_GRACE_S = 1.0  # how long every Torque may fail its seal, none passing, before the plant names the key
+
+
+class KeyWatch:
+    """Whether the controller holds the run's key at all: Torques keep coming, and not one since the
+    run began has passed its seal (a controller given another key, or sealing wrongly), for KEY_GRACE_S."""
+
+    def __init__(self) -> None:
+        self.valid_seen = False
+        self.forged, self.since = 0, None
+
+    def saw(self, authentic: bool) -> None:
+        if authentic:
+            self.valid_seen = True
+        elif not self.valid_seen:
+            self.forged += 1
+            self.since = self.since or time.monotonic()
+
+    def wait(self, timeout: float) -> float:
+        """`timeout`, cut to what is left of the grace while only forged Torques have come."""
+        if self.valid_seen or self.since is None:
+            return timeout
+        return max(0.0, min(timeout, self.since + KEY_GRACE_S - time.monotonic()))
+
+    def check(self, run: str) -> None:
+        if not self.valid_seen and self.since is not None and time.monotonic() - self.since >= KEY_GRACE_S:
+            raise PeerError(f"the controller's Torques fail their authenticator: does it hold the key of run {run}? "
+                            f"({self.forged} Torque{'s' * (self.forged != 1)} without a valid seal in {KEY_GRACE_S:g} "
+                            "s, none with one)")
 
 
 class Supervised:
@@ -188,12 +217,14 @@ class Rearm:
         self.node.reply(query, self.channel, payload, counter)
 
 
-def torque_for(node: Node, plant: PlantSide, out: Outputs, seq: int, timeout: float) -> Torque:
+def torque_for(node: Node, plant: PlantSide, out: Outputs, seq: int, timeout: float, keys: KeyWatch) -> Torque:
     """Lockstep: Torque `seq`. Anything else that arrives meanwhile is rejected and reported."""
     while True:
-        item = node.next(timeout)
+        item = node.next(keys.wait(timeout))
+        keys.check(node.run)
         if item is None:
             raise PeerError(f"no Torque {seq} from the controller of run {node.run} within {timeout:g} s")
+        keys.saw(bool(item[3]))
         if not item[3]:
             out.events(plant.t, seq, plant.gateway.forged(f"a Torque while Torque {seq} was awaited"))
             continue
@@ -206,11 +237,11 @@ def torque_for(node: Node, plant: PlantSide, out: Outputs, seq: int, timeout: fl
 
 
 def run_lockstep(node: Node, plant: PlantSide, out: Outputs, progress: Progress, timeout: float) -> dict[str, int]:
-    line = DelayLine(plant.delay)
+    line, keys = DelayLine(plant.delay), KeyWatch()
     while not plant.done:
         state = plant.observe()
         out.state(state)
-        torque = torque_for(node, plant, out, state.seq, timeout)
+        torque = torque_for(node, plant, out, state.seq, timeout, keys)
         t, seq = plant.t, plant.k
         truth, events = plant.apply(line.push(torque))
         out.truth(t, seq, truth, events)
@@ -218,11 +249,12 @@ def run_lockstep(node: Node, plant: PlantSide, out: Outputs, progress: Progress,
     return {}
 
 
-def due_torque(node: Node, plant: PlantSide, out: Outputs, due: int) -> tuple[Torque | None, int, int]:
+def due_torque(node: Node, plant: PlantSide, out: Outputs, due: int, keys: KeyWatch) -> tuple[Torque | None, int, int]:
     """Realtime: of everything that arrived since the last tick, the newest Torque of seq `due`, its
     arrival time, and how many Torques came too late to be used."""
     chosen, received, late = None, 0, 0
     while (item := node.next(0)) is not None:
+        keys.saw(bool(item[3]))
         if not item[3]:  # not from the run's controller: neither applied nor allowed to displace its Torque
             out.events(plant.t, plant.k, plant.gateway.forged(f"a Torque at tick {plant.k}"))
             continue
@@ -235,6 +267,7 @@ def due_torque(node: Node, plant: PlantSide, out: Outputs, due: int) -> tuple[To
             late += 1
         else:
             out.events(plant.t, plant.k, [plant.gateway.reject(f"Torque {torque.seq} ahead of tick {plant.k}")])
+    keys.check(node.run)
     return chosen, received, late
 
 
@@ -244,12 +277,12 @@ def run_realtime(node: Node, plant: PlantSide, out: Outputs, progress: Progress,
     half a period late (`overrun`: it lost the clock)."""
     period = round(plant.scenario.period * 1e9)
     own_clock = plant.drive.owns_clock
-    sent, late, overrun = 0, 0, 0
+    sent, late, overrun, keys = 0, 0, 0, KeyWatch()
     while not plant.done:
         if not own_clock:
             overrun += wait_until(start + plant.k * period) > period // 2
         plant.sample()
-        torque, received, stale = due_torque(node, plant, out, plant.k - 1)
+        torque, received, stale = due_torque(node, plant, out, plant.k - 1, keys)
         late += stale
         rtt_us = None if torque is None else (received - sent) / 1e3  # `sent`: State k − 1
         sent = out.state(plant.state(rtt_us))

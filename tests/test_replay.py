@@ -1,7 +1,8 @@
-"""Messages bound to their run, channel and place in their sender's stream: a replayer beside a
-lockstep run re-sends everything it captures (States, Torques, Telemetry, Truth, Events; Telemetry
-on the torque key too), and a previous run's capture is re-sent into the next run under the same
-key bytes. No figure of either run moves; the logs count what was dropped."""
+"""Strangers beside a lockstep run. Messages are bound to their run, channel and place in their
+sender's stream: a replayer re-sends everything it captures (States, Torques, Telemetry, Truth,
+Events; Telemetry on the torque key too), and a previous run's capture is re-sent into the next run
+under the same key bytes; tokens count only once proven: a stranger's, before and during the run,
+count for nothing. No figure of any run moves; the logs count what was dropped or ignored."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import queue
 import subprocess
 import sys
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -18,6 +20,7 @@ import zenoh
 
 from ctm.apps.inproc import run_inproc
 from ctm.apps.launch import free_port, run_distributed
+from ctm.common.keys import token_key
 from ctm.common.metrics import evaluate
 from ctm.common.scenario import load_scenario
 from ctm.runtime.log import read_log
@@ -134,3 +137,33 @@ def test_a_replayer_and_a_previous_runs_capture_change_no_figure_and_the_logs_co
     second_log = read_log(Path(second["mcap"]))
     second_end = next(e for e in second_log.events if e["kind"] == "end" and e["source"] == "plant")
     assert second_end["seq"] == scenario.steps and second_end["detail"] == f"{scenario.steps} ticks"
+
+
+@pytest.mark.processes
+def test_strangers_tokens_before_and_during_a_run_change_nothing_and_are_logged(tmp_path: Path) -> None:
+    """Tokens of a controller built from other messages and of a plant with another scenario, held
+    by a stranger from before tick 0, and more that come and go mid-run: the run neither stops nor
+    waits, its figures are the in-process run's, and the log names the tokens it ignored."""
+    scenario = load_scenario("paper-2link", ["duration=2"])
+    endpoint, run, key_file = f"tcp/127.0.0.1:{free_port()}", "strangers", tmp_path / "strangers.key"
+    write_key(key_file, run)
+    fakes = [token_key("controller", run, "none", "0123456789ab"), token_key("plant", run, "0123456789ab")]
+    with zenoh.open(zenoh_config(connect=[endpoint], env={})) as stranger:
+        held = [stranger.liveliness().declare_token(fake) for fake in fakes]
+        with ThreadPoolExecutor(1) as pool:
+            future = pool.submit(run_distributed, scenario, tmp_path, progress=False, run_id=run, endpoint=endpoint,
+                                 key_file=key_file)
+            deadline = time.monotonic() + 120
+            while not list(stranger.info.peers_zid()) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            while not future.done():  # mid-run: tokens that come and go
+                token = stranger.liveliness().declare_token(token_key("recorder", run, "feedfacecafe"))
+                time.sleep(0.2)
+                token.undeclare()
+            result = future.result(timeout=300)
+        for token in held:
+            token.undeclare()
+    assert_figures_of_inproc(result, scenario)
+    log = read_log(Path(result["mcap"]))
+    ignored = " ".join(e["detail"] for e in log.events if e["kind"] == "ignored")
+    assert all(fake in ignored for fake in fakes), ignored

@@ -16,6 +16,7 @@ from ctm.common.keys import (KeyExprError, check_run_id, data_key, data_keys, pa
 from ctm.common.messages import CODECS, SCHEMA_HASH, State, Torque
 from ctm.apps.launch import free_port
 from ctm.runtime.transport import PeerError, decode, non_finite_field, open_node, publisher_options, zenoh_config
+from ctm.runtime.zconfig import unseen_hint
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 
@@ -211,3 +212,17 @@ def test_required_peer_that_leaves_ends_the_wait() -> None:
         controller.session.close()
         with pytest.raises(PeerError, match="the controller of run t-gone went away"):
             plant.next(5.0)
+
+
+def test_a_session_that_sees_nothing_is_told_why_from_its_links() -> None:
+    alone = zenoh_config(connect=[f"tcp/127.0.0.1:{free_port()}"], env={})
+    with zenoh.open(alone) as session:
+        assert unseen_hint(session, "peer").startswith("no Zenoh link at all")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh_config(file=DEPLOY / "router.json5", listen=[endpoint], env={})
+    with zenoh.open(router), zenoh.open(zenoh_config(connect=[endpoint], env={})) as peer:
+        deadline = time.monotonic() + 10
+        while not list(peer.info.routers_zid()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert "a Zenoh peer linked to a router only" in unseen_hint(peer, "peer")
+        assert unseen_hint(peer, "client") == ""

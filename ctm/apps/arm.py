@@ -25,6 +25,9 @@ RETRY_S = 0.01  # a new session learns of the plant's queryable a moment after i
 # Replies came, none sealed with this key, for this long: the key is not the run's (a stranger's
 # junk answers beside the plant's never end the wait, the plant's sealed one comes with them).
 UNSEALED_S = 1.0
+# Under SCHED_FIFO where allowed, below the realtime plant and controller (20): on a machine whose
+# cores are busy, the request goes out and the answer is read without waiting for their turn.
+ARM_PRIORITY = 10
 
 
 def parser() -> argparse.ArgumentParser:
@@ -81,6 +84,13 @@ def ask(session, run: str, key: bytes, timeout: float) -> tuple[dict | None, int
 
 def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
+    from ctm.runtime.scheduling import realtime_priority
+
+    with realtime_priority(ARM_PRIORITY):  # refused without the right: then at normal priority
+        return rearm(args)
+
+
+def rearm(args: argparse.Namespace) -> int:
     import zenoh
 
     from ctm.common.auth import RunKeyError

@@ -42,7 +42,7 @@ from ctm.runtime.zconfig import EMBEDDED, unseen_hint, zenoh_config  # noqa: F40
 ALIVE = "alive"  # inbox tag of a liveliness change, beside the message kinds
 QUERY = "query"  # inbox tag of a query to one of the node's queryables: (QUERY, query, its key expression)
 PROOF = "proof"  # inbox tag of a handshake reply: (PROOF, token key, nonce, payload, attachment)
-UNPROVEN = "unproven"  # inbox tag of a handshake's end: (UNPROVEN, token key)
+UNPROVEN = "unproven"  # inbox tag of a handshake's end: (UNPROVEN, token key, nonce)
 UNSIGNED = Origin("", -1)  # what a node without a key takes every message to come from
 POLL_S = 0.2  # how often a blocked loop looks at the stop flag
 SCENARIO_TIMEOUT_S = 5.0  # how long to wait for a peer to say which scenario it runs

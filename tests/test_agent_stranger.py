@@ -61,7 +61,12 @@ class Stranger:
                                     else reply.err.payload.to_bytes().decode())
 
     def ask(self, key: str, payload: bytes = b"") -> list[zenoh.Reply]:
-        return list(self.session.get(key, payload=payload, timeout=10))
+        """The replies to one request of its own, asked again while none comes (a new session learns
+        of the agent's queryables a moment after it connects)."""
+        deadline = time.monotonic() + 30
+        while not (replies := list(self.session.get(key, payload=payload, timeout=10))) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        return replies
 
     def close(self) -> None:
         self.stopping.set()

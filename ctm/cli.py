@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # `python -m ctm.cli`: as the `ctm` executable, `arm` before the imports below
+    from ctm.entry import main
+
+    main()
+
 import json
 import math
-import time
 from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Optional
@@ -15,7 +19,7 @@ from rich.markup import escape
 
 from ctm.common.scenario import METHODS, ScenarioError, builtin_names, load_scenario
 from ctm.runtime.output import console, err_console, fail
-from ctm.services.serve import ConfigOpt, ConnectOpt, ListenOpt, serve
+from ctm.services.serve import ConfigOpt, ConnectOpt, FleetKeyOpt, ListenOpt, serve
 from ctm.services.cia402.command import emulate as emulate_cia402
 
 if TYPE_CHECKING:
@@ -164,6 +168,7 @@ def run(
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     config: ConfigOpt = None,
+    fleet_key: FleetKeyOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
 ) -> None:
     """Run a scenario and print its per-joint metrics and outcome. Exits 0 if the outcome is ok, 3 if
@@ -197,7 +202,7 @@ def run(
             validate(chosen)
             result = evaluate(run_inproc(chosen))
         elif wanted:
-            result = placed_run(chosen, wanted, out, connect, listen, config, not as_json, rt_priority)
+            result = placed_run(chosen, wanted, out, connect, listen, config, fleet_key, not as_json, rt_priority)
         else:
             result = run_distributed(chosen, out, progress=not as_json, live=live, rt_priority=rt_priority)
     except (ScenarioError, OutputError, PlacementError) as err:
@@ -223,11 +228,22 @@ def zenoh_options(connect: list[str] | None, listen: list[str] | None, config: P
 
 
 def placed_run(chosen, wanted: dict[str, str], out: Path, connect: list[str] | None, listen: list[str] | None,
-               config: Path | None, progress: bool, rt_priority: int | None) -> RunResult:
+               config: Path | None, fleet_key: Path | None, progress: bool, rt_priority: int | None) -> RunResult:
     from ctm.apps.placement import run_placed
 
-    return run_placed(chosen, wanted, out, zenoh_options(connect, listen, config), progress=progress,
-                      rt_priority=rt_priority)
+    return run_placed(chosen, wanted, out, zenoh_options(connect, listen, config), fleet_of(fleet_key),
+                      progress=progress, rt_priority=rt_priority)
+
+
+def fleet_of(path: Path | None) -> bytes:
+    """The fleet key of --fleet-key (or $CTM_FLEET_KEY), or a clean exit naming the problem."""
+    from ctm.common.fleet import FleetKeyError
+    from ctm.runtime.runkey import fleet_key_of
+
+    try:
+        return fleet_key_of(path)
+    except FleetKeyError as err:
+        fail(str(err))
 
 
 @app.command()
@@ -235,6 +251,7 @@ def agents(
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     config: ConfigOpt = None,
+    fleet_key: FleetKeyOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON list")] = False,
 ) -> None:
     """List the agents on the network (`ctm agent` on each machine): name, labels, ctm version, cores, load, services.
@@ -244,19 +261,24 @@ def agents(
     from rich.table import Table
 
     from ctm.common.agents import describe
-    from ctm.apps.placement import agents_on
+    from ctm.apps.placement import Fleet, agents_on
+    from ctm.runtime.zconfig import unseen_hint
 
+    fleet = fleet_of(fleet_key)
     try:
         session = zenoh.open(zenoh_options(connect, listen, config))
     except zenoh.ZError as err:
         fail(f"cannot reach the agents' network: {err}", code=1)
     with session:
-        found = agents_on(session)
+        found = agents_on(Fleet(session, fleet))
+        mode = json.loads(zenoh_options(connect, listen, config).get_json("mode"))
+        hint = "" if found else unseen_hint(session, mode)
     if as_json:
         print(json.dumps([msgspec.to_builtins(agent) for agent in found]))
         return
     if not found:
-        console.print(describe(found), highlight=False)
+        console.print(describe(found) + (f"; this command has {hint}" if hint else ""), highlight=False,
+                      soft_wrap=True)
         return
     table = Table("name", "labels", "host", "ctm", "cores", "load", "services")
     for agent in found:
@@ -267,36 +289,13 @@ def agents(
 
 
 
-@app.command()
-def arm(
-    run_id: Annotated[str, typer.Argument(metavar="RUN", help="the run id whose plant should leave its safe state")],
-    connect: Annotated[Optional[list[str]], typer.Option("--connect", help="Zenoh endpoint of the run, repeatable")] = None,
-    config: Annotated[Optional[Path], typer.Option("--config", help="Zenoh JSON5 config")] = None,
-    timeout: Annotated[float, typer.Option(help="seconds to wait for the plant's answer")] = 5.0,
-) -> None:
-    """Re-arm a plant's gateway after its watchdog tripped. Exits 0 once re-armed, 1 otherwise."""
-    import zenoh
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True}, add_help_option=False)
+def arm(ctx: typer.Context) -> None:
+    """Re-arm a run's plant after its watchdog tripped, proving the run's key: `ctm arm RUN --key-file FILE
+    [--connect ENDPOINT] [--config FILE] [--timeout S]` (`ctm arm --help`). Exits 0 once re-armed, 1 otherwise."""
+    from ctm.apps.arm import main
 
-    from ctm.common.keys import KeyExprError, rearm_key
-    from ctm.runtime.transport import zenoh_config
-
-    try:
-        key = rearm_key(run_id)
-    except KeyExprError as err:
-        fail(str(err))
-    deadline = time.monotonic() + timeout
-    with zenoh.open(zenoh_config(connect or (), (), config)) as session:
-        # A new session learns of the plant's queryable a moment after it connects (long, on a
-        # loaded machine), and a get that matches no queryable returns at once: ask until answered.
-        while not (replies := list(session.get(key, timeout=max(deadline - time.monotonic(), 0.01)))) \
-                and time.monotonic() < deadline:
-            time.sleep(0.05)
-    for reply in replies:
-        if reply.ok is not None:
-            console.print(f"{run_id}: {reply.ok.payload.to_bytes().decode()}", highlight=False)
-            raise typer.Exit(0)
-    reasons = [reply.err.payload.to_bytes().decode() for reply in replies]
-    fail(f"{run_id}: " + ("; ".join(reasons) or f"no plant of this run answered within {timeout:g} s"), code=1)
+    raise typer.Exit(main(ctx.args))
 
 
 CAPABILITY_WORDS = {"lockstep": "lockstep", "velocity": "velocity", "truth": "truth", "clock": "own-clock"}
@@ -322,16 +321,36 @@ def drives(as_json: Annotated[bool, typer.Option("--json", help="print a JSON li
 
 
 @app.command()
-def key(out: Annotated[Path, typer.Option(help="the key file to write (readable by you only)")]) -> None:
-    """Make a run key: give the same file to a run's plant, controller and recorder (`--key-file`),
-    which then accept only each other's messages. `ctm run` makes one per run by itself."""
+def key(out: Annotated[Path, typer.Option(help="the key file to write (readable by you only)")],
+        run_id: Annotated[str, typer.Option("--run", help="the run the key is for: another run's services refuse it")]
+        ) -> None:
+    """Make a run key for one run: give the same file to its plant, controller and recorder
+    (`--key-file`), which then accept only each other's messages. `ctm run` makes one per run by itself."""
+    from ctm.common.keys import KeyExprError, check_run_id
     from ctm.runtime.runkey import write_key
 
     try:
-        write_key(out)
+        write_key(out, check_run_id(run_id))
+    except KeyExprError as err:
+        fail(str(err))
     except OSError as err:
         fail(f"--out {out}: {err.strerror or err}")
-    console.print(f"wrote a run key to {out}", highlight=False)
+    console.print(f"wrote the key of run {run_id} to {out}", highlight=False)
+
+
+@app.command("fleet-key")
+def fleet_key_command(out: Annotated[Path, typer.Option(help="the fleet key file to write (readable by you only)")]
+                      ) -> None:
+    """Make a fleet credential: install the file on each agent's machine (`ctm agent --fleet-key`) and the
+    operator's (`ctm run --on … --fleet-key`, or $CTM_FLEET_KEY); agents obey only requests that prove it."""
+    from ctm.runtime.runkey import write_fleet_key
+
+    try:
+        write_fleet_key(out)
+    except OSError as err:
+        fail(f"--out {out}: {err.strerror or err}")
+    console.print(f"wrote a fleet key to {out}: copy it to each agent's machine, over a channel you trust",
+                  highlight=False)
 
 
 @app.command()

@@ -11,7 +11,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from ctm.common.metrics import evaluate
+from ctm.common.metrics import evaluate, mismatch
 from ctm.common.result import RunResult, as_dict
 from ctm.common.statistics import flatten
 from ctm.runtime.log import Log, LogError, read_log
@@ -24,13 +24,16 @@ TIMING = (("gateway.missed", "misses"), ("rtt_us.p50", "RTT p50 [µs]"), ("rtt_u
 
 def evaluate_log(path: Path, steady_window: float | None = None) -> tuple[RunResult, Log]:
     """The result of the run in `path`, with its log (`warning` when it is truncated and `problems`
-    when it is damaged: the metrics are then those of what could be read)."""
+    when it is damaged: the metrics are then those of what could be read); LogError when its
+    metadata's scenario cannot be the one its messages were made with."""
     log = read_log(path)
     return of_log(log, path, steady_window), log
 
 
 def of_log(log: Log, path: Path, steady_window: float | None = None) -> RunResult:
     """A read log's result, with where it came from."""
+    if why := mismatch(log.trace):
+        raise LogError(f"{path}: {why}")
     return msgspec.structs.replace(evaluate(log.trace, steady_window, log.complete), mcap=str(path),
                                    warning=None if log.complete else log.warning, problems=log.problems)
 

@@ -278,7 +278,7 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
         own_key = key_file is None
         if own_key:
             key_file = Path(scratch) / "run.key"
-            write_key(key_file)
+            write_key(key_file, run_id)
         argv = commands(spec, run_id, mcap, endpoint, peer_timeout, key_file, live, rt_priority)
         # Once every service has read it, the run's own key leaves the disk: a launcher killed
         # with SIGKILL (which no handler sees) cannot leave it behind in its scratch directory.

@@ -48,9 +48,48 @@ def scenario_reference(trace: Trace) -> np.ndarray:
     return reference.table(trace.t)[0]
 
 
+def no_ticks(trace: Trace, complete: bool) -> RunResult:
+    """A run that ended before its first tick had its Telemetry: no figure (NaN), its outcome and why."""
+    nan = [float("nan")] * trace.q.shape[1]
+    ruling = verdict(trace.scenario, trace.events, 0, 0.0, complete)
+    scenario = trace.scenario
+    return RunResult(scenario=scenario.name, method=scenario.control.method, mode=scenario.clock.mode, steps=0,
+                     rms_tracking_error=nan, steady_state_error=nan, max_tracking_error=nan,
+                     rms_velocity_estimation_error=nan, rms_torque=nan, gateway=gateway_counts(trace),
+                     outcome=ruling.outcome, reason=ruling.reason, closing=closing_of(trace))
+
+
+def closing_of(trace: Trace) -> Closing | None:
+    closing = closing_event(trace.events)
+    return None if closing is None else Closing(kind=closing["kind"], seq=closing.get("seq"), detail=closing.get("detail"))
+
+
+def mismatch(trace: Trace) -> str:
+    """Why the scenario a log's metadata holds cannot be the one its messages were made with ("" if
+    it can): the joints, the period, or the ticks of the plant's end Event differ."""
+    from ctm.common.setup import robot_of
+
+    scenario = trace.scenario
+    dof = robot_of(scenario).dof
+    if trace.q.shape[1] != dof:
+        return (f"the scenario says robot {scenario.robot} with {dof} joints, the messages have {trace.q.shape[1]}: "
+                "the metadata was edited, or is another run's")
+    if not np.allclose(trace.t, trace.seq * scenario.period, rtol=0.0, atol=1e-9):
+        tick = int(trace.seq[np.argmax(np.abs(trace.t - trace.seq * scenario.period))])
+        return (f"the scenario's period is {scenario.period:g} s, but tick {tick} of the messages is at "
+                f"t = {trace.t[trace.seq == tick][0]:g} s: the metadata was edited, or is another run's")
+    closing = closing_event(trace.events)
+    if closing is not None and closing.get("kind") == "end" and closing.get("seq") != scenario.steps:
+        return (f"the plant's end Event counts {closing.get('seq')} ticks, the scenario has {scenario.steps}: the "
+                "metadata was edited, or is another run's")
+    return ""
+
+
 def evaluate(trace: Trace, steady_window: float | None = None, complete: bool = True) -> RunResult:
     """The metrics of a run, scored against the scenario's reference, with its outcome (a log that
     is not `complete` was cut short)."""
+    if not trace.ticks:
+        return no_ticks(trace, complete)
     scenario = trace.scenario
     window = scenario.steady_window if steady_window is None else steady_window
     q_d = scenario_reference(trace)
@@ -58,7 +97,6 @@ def evaluate(trace: Trace, steady_window: float | None = None, complete: bool = 
     departure = np.abs(trace.q_d - q_d)
     steady = trace.t >= trace.t[-1] - window + 1e-12
     ruling = verdict(scenario, trace.events, trace.ticks, float(departure.max()), complete)
-    closing = closing_event(trace.events)
     return RunResult(
         scenario=scenario.name, method=scenario.control.method, mode=scenario.clock.mode, steps=int(trace.ticks),
         rms_tracking_error=rms(error),
@@ -72,8 +110,7 @@ def evaluate(trace: Trace, steady_window: float | None = None, complete: bool = 
         gateway=gateway_counts(trace),
         reference_departure=departure_of(departure, trace.seq),
         outcome=ruling.outcome, reason=ruling.reason,
-        closing=None if closing is None else Closing(kind=closing["kind"], seq=closing.get("seq"),
-                                                     detail=closing.get("detail")),
+        closing=closing_of(trace),
         rtt_us=round_trip(trace) if scenario.clock.mode == "realtime" else None,
         model=None if (model := scenario.control.model) is None else ModelUsed(
             robot=model.robot, source=model.source, condition=model.condition))

@@ -27,6 +27,7 @@ class GatewayCounts(Part):
     max_consecutive_misses: int = 0
     rejected: int = 0  # malformed Torques
     forged: int = 0  # Torques whose authenticator failed
+    replayed: int = 0  # Torques not newer than the last one taken from their sender (a replay)
     clamped: int = 0  # Torques applied clamped to the torque or torque-rate limit
     watchdog: int = 0  # watchdog trips into the safe state
     rearmed: int = 0

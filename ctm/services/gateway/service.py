@@ -24,6 +24,7 @@ held too, before it is closed.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -46,6 +47,38 @@ PROGRESS_S = 0.5
 # computing hand it over within 0.1 ms instead of Python's default 5 ms.
 SWITCH_S = 1e-4
 FINISH_TIMEOUT_S = 30.0  # how long the plant waits for the recorder to finalise the log
+# A re-arm request is sealed with its wall-clock time (ns): one older than the newest taken, or this
+# far from the plant's clock, is a replay or stale, and refused.
+REARM_WINDOW_S = 30.0
+KEY_GRACE_S = 1.0  # how long every Torque may fail its seal, none passing, before the plant names the key
+
+
+class KeyWatch:
+    """Whether the controller holds the run's key at all: Torques keep coming, and not one since the
+    run began has passed its seal (a controller given another key, or sealing wrongly), for KEY_GRACE_S."""
+
+    def __init__(self) -> None:
+        self.valid_seen = False
+        self.forged, self.since = 0, None
+
+    def saw(self, authentic: bool) -> None:
+        if authentic:
+            self.valid_seen = True
+        elif not self.valid_seen:
+            self.forged += 1
+            self.since = self.since or time.monotonic()
+
+    def wait(self, timeout: float) -> float:
+        """`timeout`, cut to what is left of the grace while only forged Torques have come."""
+        if self.valid_seen or self.since is None:
+            return timeout
+        return max(0.0, min(timeout, self.since + KEY_GRACE_S - time.monotonic()))
+
+    def check(self, run: str) -> None:
+        if not self.valid_seen and self.since is not None and time.monotonic() - self.since >= KEY_GRACE_S:
+            raise PeerError(f"the controller's Torques fail their authenticator: does it hold the key of run {run}? "
+                            f"({self.forged} Torque{'s' * (self.forged != 1)} without a valid seal in {KEY_GRACE_S:g} "
+                            "s, none with one)")
 
 
 class Supervised:
@@ -135,23 +168,74 @@ class Progress:
             self.due = now + PROGRESS_S
 
 
-def rearm(query: zenoh.Query, plant: PlantSide, out: Outputs) -> None:
-    """Answer `ctm arm`: enable the drive and leave the safe state if the gateway is in it, and say what was done."""
-    if plant.gateway is not None and plant.gateway.safe:
+class Rearm:
+    """Answers `ctm arm` on `ctm/<run>/rearm`: a request sealed with the run's key and its wall-clock
+    time, whose JSON payload says who asks (`{"who": …}`). The reply, sealed with the request's
+    counter, is JSON `{"rearmed": bool, "tick": int, "detail": str}`: the tick it re-armed at, or why
+    not (refused, not in the safe state, the run over)."""
+
+    def __init__(self, node: Node, plant: PlantSide, out: Outputs) -> None:
+        self.node, self.plant, self.out = node, plant, out
+        self.channel = rearm_key(node.run)
+        self.newest = 0  # the counter of the newest request taken
+        self.ended = False  # the run is over: nothing to re-arm any more
+        self.refused = 0
+
+    def __call__(self, query: zenoh.Query) -> None:
+        origin = self.node.verify_query(query, self.channel)
+        if origin is None:
+            self.refused += 1
+            if self.refused == 1:
+                self.out.events(self.plant.t, self.plant.k, [("refused", "a re-arm request without the run's "
+                                                                         "authenticator: refused (any more too)")])
+            return self._answer(query, 0, False, "refused: the request does not prove this run's key")
+        why = self._refusal(origin.counter)
+        if why:
+            return self._answer(query, origin.counter, False, why)
+        self.newest = origin.counter
+        who = self._who(query)
+        plant, gateway = self.plant, self.plant.gateway
+        if self.ended:
+            return self._answer(query, origin.counter, False, f"the run is over (ended at tick {plant.k})")
+        if gateway is None or not gateway.safe:
+            return self._answer(query, origin.counter, False,
+                                f"not in the safe state (tick {plant.k}): nothing to re-arm")
         plant.drive.enable()
-        plant.gateway.rearm()
-        out.events(plant.t, plant.k, [("rearmed", f"re-armed at tick {plant.k}")])
-        query.reply(query.key_expr, f"re-armed at tick {plant.k}".encode())
-    else:
-        query.reply_err(f"not in the safe state (tick {plant.k}): nothing to re-arm".encode())
+        gateway.rearm()
+        self.out.events(plant.t, plant.k, [("rearmed", f"re-armed at tick {plant.k}, asked by {who}")])
+        self._answer(query, origin.counter, True, f"re-armed at tick {plant.k}")
+
+    def _refusal(self, counter: int) -> str:
+        if self.node.key is None:
+            return ""
+        if counter <= self.newest:
+            return "refused: a replayed request (not newer than one already taken)"
+        skew = abs(time.time_ns() - counter) / 1e9
+        if skew > REARM_WINDOW_S:
+            return f"refused: the request's time is {skew:.0f} s from the plant's clock (at most {REARM_WINDOW_S:g})"
+        return ""
+
+    @staticmethod
+    def _who(query: zenoh.Query) -> str:
+        try:
+            who = json.loads(b"" if query.payload is None else query.payload.to_bytes())["who"]
+        except (ValueError, TypeError, KeyError):
+            return "an unnamed holder of the run's key"
+        return str(who)[:200]
+
+    def _answer(self, query: zenoh.Query, counter: int, rearmed: bool, detail: str) -> None:
+        payload = json.dumps({"rearmed": rearmed, "tick": self.plant.k, "detail": detail}).encode()
+        self.node.reply(query, self.channel, payload, counter)
 
 
-def torque_for(node: Node, plant: PlantSide, out: Outputs, seq: int, timeout: float) -> Torque:
+def torque_for(node: Node, plant: PlantSide, out: Outputs, seq: int, timeout: float, keys: KeyWatch) -> Torque:
     """Lockstep: Torque `seq`. Anything else that arrives meanwhile is rejected and reported."""
     while True:
-        item = node.next(timeout)
+        item = node.next(keys.wait(timeout))
+        keys.check(node.run)
         if item is None:
             raise PeerError(f"no Torque {seq} from the controller of run {node.run} within {timeout:g} s")
+        keys.saw(bool(item[3]))
         if not item[3]:
             out.events(plant.t, seq, plant.gateway.forged(f"a Torque while Torque {seq} was awaited"))
             continue
@@ -164,11 +248,11 @@ def torque_for(node: Node, plant: PlantSide, out: Outputs, seq: int, timeout: fl
 
 
 def run_lockstep(node: Node, plant: PlantSide, out: Outputs, progress: Progress, timeout: float) -> dict[str, int]:
-    line = DelayLine(plant.delay)
+    line, keys = DelayLine(plant.delay), KeyWatch()
     while not plant.done:
         state = plant.observe()
         out.state(state)
-        torque = torque_for(node, plant, out, state.seq, timeout)
+        torque = torque_for(node, plant, out, state.seq, timeout, keys)
         t, seq = plant.t, plant.k
         truth, events = plant.apply(line.push(torque))
         out.truth(t, seq, truth, events)
@@ -176,11 +260,12 @@ def run_lockstep(node: Node, plant: PlantSide, out: Outputs, progress: Progress,
     return {}
 
 
-def due_torque(node: Node, plant: PlantSide, out: Outputs, due: int) -> tuple[Torque | None, int, int]:
+def due_torque(node: Node, plant: PlantSide, out: Outputs, due: int, keys: KeyWatch) -> tuple[Torque | None, int, int]:
     """Realtime: of everything that arrived since the last tick, the newest Torque of seq `due`, its
     arrival time, and how many Torques came too late to be used."""
     chosen, received, late = None, 0, 0
     while (item := node.next(0)) is not None:
+        keys.saw(bool(item[3]))
         if not item[3]:  # not from the run's controller: neither applied nor allowed to displace its Torque
             out.events(plant.t, plant.k, plant.gateway.forged(f"a Torque at tick {plant.k}"))
             continue
@@ -193,6 +278,7 @@ def due_torque(node: Node, plant: PlantSide, out: Outputs, due: int) -> tuple[To
             late += 1
         else:
             out.events(plant.t, plant.k, [plant.gateway.reject(f"Torque {torque.seq} ahead of tick {plant.k}")])
+    keys.check(node.run)
     return chosen, received, late
 
 
@@ -202,12 +288,12 @@ def run_realtime(node: Node, plant: PlantSide, out: Outputs, progress: Progress,
     half a period late (`overrun`: it lost the clock)."""
     period = round(plant.scenario.period * 1e9)
     own_clock = plant.drive.owns_clock
-    sent, late, overrun = 0, 0, 0
+    sent, late, overrun, keys = 0, 0, 0, KeyWatch()
     while not plant.done:
         if not own_clock:
             overrun += wait_until(start + plant.k * period) > period // 2
         plant.sample()
-        torque, received, stale = due_torque(node, plant, out, plant.k - 1)
+        torque, received, stale = due_torque(node, plant, out, plant.k - 1, keys)
         late += stale
         rtt_us = None if torque is None else (received - sent) / 1e3  # `sent`: State k − 1
         sent = out.state(plant.state(rtt_us))
@@ -228,7 +314,7 @@ def leave_after_the_recorder(node: Node) -> None:
         print(f"plant: the recorder of run {node.run} did not finish within {FINISH_TIMEOUT_S:g} s", file=sys.stderr)
 
 
-def serve(node: Node, plant: PlantSide, out: Outputs, progress: Progress, peer_timeout: float) -> None:
+def serve(node: Node, plant: PlantSide, out: Outputs, progress: Progress, peer_timeout: float, rearm: Rearm) -> None:
     """The run: the drive enabled, the start Event, the ticks, the closing Event."""
     scenario = plant.scenario
     channels = [kind for kind in TICK_KINDS if kind != "truth" or plant.drive.has_truth]
@@ -248,13 +334,16 @@ def serve(node: Node, plant: PlantSide, out: Outputs, progress: Progress, peer_t
         publish_notes(node, plant)
     except (PeerError, Stopped, DriveFault, ScenarioError) as err:
         try_to_hold(plant.drive)  # whatever ended the run, the arm is left in the drive's safe state
+        rearm.ended = True
         stopped = try_to_stop(plant.drive)
         publish_notes(node, plant)
         detail = "; ".join(filter(None, [str(err) or "stopped by a signal", stopped]))
-        node.event(plant.t, "aborted", detail, plant.k, counts=plant.final_counts())
+        node.event(plant.t, "aborted", detail, plant.k, counts=plant.final_counts(replayed=node.replayed["torque"]))
         leave_after_the_recorder(node)
         raise
-    node.event(plant.t, "end", f"{plant.k} ticks", plant.k, counts=plant.final_counts(**loop))
+    rearm.ended = True
+    node.event(plant.t, "end", f"{plant.k} ticks", plant.k,
+               counts=plant.final_counts(**loop, replayed=node.replayed["torque"]))
     leave_after_the_recorder(node)
 
 
@@ -269,11 +358,12 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, key: bytes, peer_ti
         with open_node("plant", run, scenario.clock.mode, config, key, scenario) as node:
             node.subscribe(node.keys["torque"])
             out = Outputs(node)
-            node.answer(rearm_key(run), lambda query: rearm(query, plant, out))
+            rearm = Rearm(node, plant, out)
+            node.answer(rearm_key(run), rearm)
             node.announce()
             node.wait_for(("controller", "recorder"), peer_timeout)
             node.required = frozenset({"controller", "recorder"})
-            serve(node, plant, out, Progress(plant.steps, progress), peer_timeout)
+            serve(node, plant, out, Progress(plant.steps, progress), peer_timeout, rearm)
     finally:
         drive.close()
 

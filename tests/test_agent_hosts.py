@@ -28,7 +28,7 @@ from test_agent import (CTM, DEPLOY, fleet_key, listed, logs, none_left, placed_
 from test_hosts import Host, ip, pytestmark as needs_root
 from test_secure import SECURE, deployment
 
-pytestmark = [needs_root, pytest.mark.usefixtures("fleet_key")]  # root and iproute2, or skip; the agents' fleet key
+pytestmark = [*needs_root, pytest.mark.usefixtures("fleet_key")]  # root and iproute2, or skip; the agents' fleet key
 LEAVES = {"drive": ["--label", "drive=true"], "ctl": [], "desk": []}  # the hub (router host) has an agent too
 PORT = 7447
 

@@ -271,6 +271,7 @@ def star(workers: int) -> Iterator[tuple[Host, list[tuple[Host, str]]]]:
 
 
 @needs_root
+@pytest.mark.root
 @pytest.mark.cluster
 @pytest.mark.processes
 def test_a_campaign_over_two_worker_hosts_brings_every_mcap_back(tmp_path: Path) -> None:

@@ -394,7 +394,3 @@ from ctm.apps import excite as _excite, identify as _identify, replay as _replay
 app.command("excite")(_excite.command)
 app.command("identify")(_identify.command)
 app.command("replay")(_replay.command)
-
-
-if __name__ == "__main__":
-    app()

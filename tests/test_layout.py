@@ -28,12 +28,21 @@ def floor_of(module: str) -> int | None:
     return found[0] if found else None
 
 
+def run_as_main(node: ast.AST) -> bool:
+    """`if __name__ == "__main__":`: what runs when the module is executed, not what importing it needs."""
+    return (isinstance(node, ast.If) and isinstance(node.test, ast.Compare) and isinstance(node.test.left, ast.Name)
+            and node.test.left.id == "__name__")
+
+
 def imports() -> dict[str, set[str]]:
-    """Every ctm module → the ctm modules it imports, at its top or inside a function."""
+    """Every ctm module → the ctm modules it imports, at its top or inside a function (not in its
+    `__main__` block)."""
     graph: dict[str, set[str]] = {}
     for path in PACKAGE.rglob("*.py"):
         name, found = module_name(path), set()
-        for node in ast.walk(ast.parse(path.read_text())):
+        tree = ast.parse(path.read_text())
+        tree.body = [node for node in tree.body if not run_as_main(node)]
+        for node in ast.walk(tree):
             if isinstance(node, ast.Import):
                 found |= {alias.name for alias in node.names if alias.name.startswith("ctm")}
             elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("ctm") and not node.level:

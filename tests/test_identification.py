@@ -249,3 +249,20 @@ def test_ctm_gains_checks_the_inertia_error_an_identified_model_reveals(panda6, 
     assert low < 1.0 < high or low < high < 1.0  # the written-down model is off, one way or both
     assert found["identified_stable"] and len(found["identified_spectral_radius"]) == 2
     assert runner.invoke(app, ["gains", "--model", str(tmp_path / "none.toml")]).exit_code == 2
+
+
+@pytest.mark.processes
+def test_a_lockstep_run_over_zenoh_on_an_identified_model_reproduces_the_inprocess_run(panda6, tmp_path):
+    """The model travels inside the scenario: the controller service cancels the same dynamics as in process."""
+    from ctm.apps.inproc import run_inproc
+    from ctm.apps.launch import run_distributed
+
+    _, robot, truth = panda6
+    path = tmp_path / "model.toml"
+    path.write_bytes(msgspec.toml.encode(model_of(robot, truth)))
+    scenario = load_scenario("paper-panda6", ["duration=0.3", "control.method=OB", f"control.model={path}"])
+    result = run_distributed(scenario, tmp_path, progress=False)
+    log, reference = read_log(Path(result["mcap"])), run_inproc(scenario)
+    for field in ("q", "dq_hat", "tau"):
+        np.testing.assert_allclose(getattr(log.trace, field), getattr(reference, field), rtol=0, atol=1e-9, err_msg=field)
+    assert result["model"]["robot"] == "panda6" and log.trace.scenario.control.model == scenario.control.model

@@ -11,6 +11,7 @@ from typing import Annotated, Optional
 import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from ctm.common.identification import (CUTOFF, Identification, IdentificationError, Samples, identify, physically_valid,
@@ -106,8 +107,8 @@ def command(
 def show(result: dict, joints: list[str]) -> None:
     console = Console()
     table = Table(title=f"held-out fit ({result['held_out_from']})")
-    for name in ("joint", "mass [kg]", "nominal [kg]", "viscous", "Coulomb [N·m]", "residual [N·m]", "residual [%]"):
-        table.add_column(name, justify="left" if name == "joint" else "right")
+    for name in ("joint", "m [kg]", "m nominal", "F_v [N·m·s]", "F_c [N·m]", "fit [N·m]", "fit [%]"):
+        table.add_column(escape(name), justify="left" if name == "joint" else "right")
     for j, joint in enumerate(joints):
         table.add_row(joint, f"{result['masses'][j]:.3f}", f"{result['nominal_masses'][j]:.3f}",
                       f"{result['viscous'][j]:.3f}", f"{result['coulomb'][j]:.3f}",

@@ -266,3 +266,16 @@ def test_a_lockstep_run_over_zenoh_on_an_identified_model_reproduces_the_inproce
     for field in ("q", "dq_hat", "tau"):
         np.testing.assert_allclose(getattr(log.trace, field), getattr(reference, field), rtol=0, atol=1e-9, err_msg=field)
     assert result["model"]["robot"] == "panda6" and log.trace.scenario.control.model == scenario.control.model
+
+
+def test_ctm_identify_on_an_excitation_log_writes_a_model_the_controller_runs_on(tmp_path):
+    scenario = load_scenario("paper-panda6-excite", ["duration=6.0"])
+    record(scenario, tmp_path / "excite.mcap", [])
+    out = tmp_path / "model.toml"
+    result = runner.invoke(app, ["identify", str(tmp_path / "excite.mcap"), "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    found = json.loads(result.stdout)
+    assert found["physically_consistent"] and max(found["held_out_percent"]) < 5.0
+    model = load_scenario("paper-panda6", [f"control.model={out}"]).control.model
+    assert model.source == "r1" and len(model.base) == 48 and len(model.held_out) == 6
+    assert np.allclose(model.coulomb, COULOMB, rtol=0.05)

@@ -45,6 +45,7 @@ STRIDE = 10  # every this many ticks enter the regression: neighbouring filtered
 MAX_CONDITION = 2000.0  # of the column-normalised base regressor: beyond, a parameter is not excited enough
 PRIOR_WEIGHT = 1e-3  # of the nominal model in the full fit: it decides only what the data cannot see
 MAX_EVALUATIONS = 200  # of the consistent fit
+LOG_BOUND = 30.0  # on the log-Cholesky diagonal: e^±30 is far beyond any body's √(moment)
 LENGTH = 0.1  # [m] the scale of first and second moments against the mass, for the prior's units
 
 
@@ -312,7 +313,8 @@ def _factor(x: np.ndarray) -> np.ndarray:
     u = np.zeros((x.shape[0], 4, 4))
     u[:, _UPPER[0], _UPPER[1]] = x
     diagonal = np.arange(4)
-    u[:, diagonal, diagonal] = np.exp(u[:, diagonal, diagonal])
+    # bounded: a trial step of the solver far out must give a large residual, not an overflow
+    u[:, diagonal, diagonal] = np.exp(np.clip(u[:, diagonal, diagonal], -LOG_BOUND, LOG_BOUND))
     return u
 
 

@@ -11,6 +11,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.processes  # every test here runs `ctm bench` as a subprocess
+
 CTM = [sys.executable, "-m", "ctm.cli", "bench", "--scenario", "paper-2link", "--json"]
 
 
@@ -29,16 +31,29 @@ def test_core_times_both_sides_against_the_bare_library_calls_of_a_tick() -> Non
     assert core["auth_us"]["tag_and_check"] > 0 and "period" in core["verdict"]
 
 
-def test_loop_and_lockstep_run_over_zenoh_to_their_end_beside_their_baselines() -> None:
-    results = bench("--part", "loop", "--part", "lockstep", "--seconds", "1")
-    loop, lockstep = results["loop"], results["lockstep"]
+@pytest.mark.realtime
+def test_loop_runs_over_zenoh_to_its_end_beside_its_baseline() -> None:
+    loop = bench("--part", "loop", "--seconds", "1")["loop"]
     assert loop["steps"] == 1000 and loop["outcome"] != "aborted" and 0 <= loop["gateway"]["missed"] <= 1000
     assert loop["gateway"]["max_consecutive_misses"] <= loop["gateway"]["missed"]
     assert loop["rtt_us"]["p50"] > 0 and loop["baseline_rtt_us"]["p50"] > 0
     assert set(loop["rss_mb"]) == {"plant", "controller", "recorder"}
-    assert lockstep["ticks_per_s"] > 0 and lockstep["bound_ticks_per_s"] > 0
+
+
+def test_lockstep_gives_its_rate_and_each_services_cpu_per_tick_beside_the_inprocess_loops() -> None:
+    lockstep = bench("--part", "lockstep", "--seconds", "1")["lockstep"]
+    # ticks/s and CPU per tick are the long run's minus the short run's: on a loaded machine their
+    # start-ups' noise can outweigh a 1 s difference, so only their consistency is held here.
+    assert lockstep["bound_ticks_per_s"] > 0 and lockstep["inproc_ticks_per_s"] > 0
     assert lockstep["realtime_factor"] == pytest.approx(lockstep["ticks_per_s"] / 1000)
     assert lockstep["of_bound"] == pytest.approx(lockstep["ticks_per_s"] / lockstep["bound_ticks_per_s"])
+    cpu, pools = lockstep["cpu_us_per_tick"], lockstep["cpu_pools_us_per_tick"]
+    assert set(cpu) == {"plant", "controller", "recorder", "all"} and set(pools) == {"plant", "controller", "recorder"}
+    assert cpu["all"] == pytest.approx(cpu["plant"] + cpu["controller"] + cpu["recorder"])
+    assert all("main" in pools[name] for name in pools)  # each service's own loop, beside Zenoh's threads
+    assert lockstep["inproc_cpu_us_per_tick"] > 0
+    assert lockstep["cpu_ratio"] == pytest.approx(cpu["all"] / lockstep["inproc_cpu_us_per_tick"])
+    assert "of CPU" in lockstep["verdict"]
 
 
 @pytest.mark.parametrize("args, says", [

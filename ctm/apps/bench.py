@@ -11,7 +11,9 @@ Every figure stands beside a baseline measured in the same invocation, on the sa
   rate, size and scheduling (ctm.apps.pingpong, on this machine); and the peak resident memory of each
   service (as its agent measures it, when placed).
 - lockstep: lockstep ticks per second over Zenoh (start-up taken out: a long run minus a short
-  one), against its bound: the in-process loop and the back-to-back ping-pong in series.
+  one), against its bound: the in-process loop and the back-to-back ping-pong in series; and the
+  CPU time a tick costs each service, by thread (its loop, Zenoh's pools), against the CPU time
+  of the in-process loop's tick.
 
 Each part has a verdict against the scenario's rate. What a part measures is imported when it runs,
 so that `ctm` itself starts without the numerical core.
@@ -173,7 +175,8 @@ def scenario_in(scenario: Scenario, mode: str) -> Scenario:
 # ------------------------------------------------------------------------------------------ lockstep
 
 def lockstep(scenario: Scenario, out: Path) -> dict:
-    """Lockstep ticks per second over Zenoh against the in-process loop and the bare transport."""
+    """Lockstep ticks per second over Zenoh against the in-process loop and the bare transport, and
+    the CPU time a tick costs each service (by thread pool) against the in-process loop's."""
     import msgspec
 
     from ctm.apps.inproc import run_inproc
@@ -182,23 +185,45 @@ def lockstep(scenario: Scenario, out: Path) -> dict:
 
     long = scenario_in(scenario, "lockstep")
     short = msgspec.structs.replace(long, duration=0.2 * long.duration)
-    started = time.perf_counter()
-    run_inproc(long)
+    ticks = long.steps - short.steps
+    inproc_cpu = []
+    for chosen in (short, short, long):  # the first pays for this process's first imports and caches
+        started, cpu = time.perf_counter(), time.process_time()
+        run_inproc(chosen)
+        inproc_cpu.append(time.process_time() - cpu)
     inproc = long.steps / (time.perf_counter() - started)
+    inproc_us = 1e6 * (inproc_cpu[2] - inproc_cpu[1]) / ticks
     transport = ping(rate=0.0, count=5000, rt_priority=0)  # back to back, at normal priority as lockstep runs
     round_trips = 1e6 / transport["rtt_us"]["p50"]
-    spans = []
+    spans, runs = [], []
     for chosen in (short, long):
         started = time.perf_counter()
-        run_distributed(chosen, out, progress=False)
+        runs.append(run_distributed(chosen, out, progress=False))
         spans.append(time.perf_counter() - started)
-    ticks_per_s = (long.steps - short.steps) / (spans[1] - spans[0])
+    ticks_per_s = ticks / (spans[1] - spans[0])
     bound = 1.0 / (1.0 / inproc + 1.0 / round_trips)  # a tick's computing and its round trip, in series
     factor = ticks_per_s * long.period
+    cpu = cpu_per_tick(runs[0], runs[1], ticks)
+    cpu_ratio = cpu["all"] / inproc_us
     return {"scenario": scenario.name, "ticks_per_s": ticks_per_s, "bound_ticks_per_s": bound,
             "of_bound": ticks_per_s / bound, "realtime_factor": factor, "inproc_ticks_per_s": inproc,
-            "transport_round_trips_per_s": round_trips,
-            "verdict": f"{factor:.2f}× real time, {ticks_per_s / bound:.2f} of the bound"}
+            "transport_round_trips_per_s": round_trips, "cpu_us_per_tick": cpu, "inproc_cpu_us_per_tick": inproc_us,
+            "cpu_ratio": cpu_ratio, "cpu_pools_us_per_tick": pools_per_tick(runs[0], runs[1], ticks),
+            "verdict": f"{factor:.2f}× real time, {ticks_per_s / bound:.2f} of the bound; a tick costs "
+                       f"{cpu['all']:.0f} µs of CPU, {cpu_ratio:.1f}× the in-process loop's"}
+
+
+def cpu_per_tick(short: RunResult, long: RunResult, ticks: int) -> dict[str, float]:
+    """Each service's CPU time per tick [µs] (start-up taken out: the long run minus the short), and `all`."""
+    per_tick = {name: 1e6 * (long.cpu[name].total_s - short.cpu[name].total_s) / ticks for name in long.cpu}
+    return {**per_tick, "all": sum(per_tick.values())}
+
+
+def pools_per_tick(short: RunResult, long: RunResult, ticks: int) -> dict[str, dict[str, float]]:
+    """Each service's CPU time per tick [µs] by thread pool: `main` (its loop) and Zenoh's."""
+    return {name: {pool: 1e6 * (seconds - short.cpu[name].pools.get(pool, 0.0)) / ticks
+                   for pool, seconds in sorted(use.pools.items())}
+            for name, use in long.cpu.items()}
 
 
 def bench(scenario: Scenario, parts: tuple[str, ...], rt_priority: int = RT_PRIORITY,
@@ -241,11 +266,17 @@ def rows_of(part: str, result: dict) -> list[tuple[str, str, str, str]]:
             rows.append((f"round trip {q} [µs]", us(result["rtt_us"], q), us(result["baseline_rtt_us"], q), ratio))
         rows += [(f"resident memory, {name} [MB]", f"{mb:.0f}", "", "") for name, mb in result["rss_mb"].items()]
         return rows
+    cpu, pools = result["cpu_us_per_tick"], result["cpu_pools_us_per_tick"]
     return [("lockstep ticks/s", f"{result['ticks_per_s']:.0f}", f"{result['bound_ticks_per_s']:.0f}",
              f"{result['of_bound']:.2f}"),
             ("real-time factor", f"{result['realtime_factor']:.2f}×", "", ""),
             ("in-process ticks/s", f"{result['inproc_ticks_per_s']:.0f}", "", ""),
-            ("bare round trips/s", f"{result['transport_round_trips_per_s']:.0f}", "", "")]
+            ("bare round trips/s", f"{result['transport_round_trips_per_s']:.0f}", "", ""),
+            ("CPU per tick, all services [µs]", f"{cpu['all']:.0f}", f"{result['inproc_cpu_us_per_tick']:.0f} in process",
+             f"{result['cpu_ratio']:.2f}×"),
+            *((f"CPU per tick, {name} [µs]", f"{cpu[name]:.0f}",
+               ", ".join(f"{pool} {us:.0f}" for pool, us in pools[name].items() if us >= 0.5), "")
+              for name in pools)]
 
 
 def command(

@@ -27,10 +27,11 @@ import msgspec
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from ctm.common.keys import SERVICES, check_run_id
-from ctm.common.result import RunResult
+from ctm.common.result import CpuUse, RunResult
 from ctm.common.scenario import Scenario, to_json
 from ctm.common.setup import validate
 from ctm.apps.forkserver import Service
+from ctm.runtime.cputime import from_output
 from ctm.runtime.log import LogError, read_log
 from ctm.runtime.output import err_console, problems
 from ctm.apps.evaluate import of_log
@@ -73,9 +74,10 @@ def free_port() -> int:
 
 def serve_command(service: str, spec: Path, run_id: str, peer_timeout: float, key_file: Path, transport: list[str],
                   mcap: Path | None = None, live: int | None = None, rt_priority: int | None = None) -> list[str]:
-    """The `ctm serve` arguments of one service; `transport` its Zenoh options (--connect, --config …)."""
+    """The `ctm serve` arguments of one service; `transport` its Zenoh options (--connect, --config …).
+    Each service says the CPU time it used as it exits (`cpu_of`)."""
     argv = [service, str(spec), "--run", run_id, "--peer-timeout", f"{peer_timeout:g}", "--key-file", str(key_file),
-            *transport]
+            "--cpu-report", *transport]
     if service == "recorder":
         return [*argv, "--out", str(mcap), *([] if live is None else ["--live", str(live)])]
     priority = [] if rt_priority is None else ["--rt-priority", str(rt_priority)]  # None: the services' default
@@ -152,6 +154,12 @@ class Services:
             except (OSError, StopIteration):  # gone, or not Linux
                 continue
             self.rss_mb[name] = int(peak.split()[1]) / 1024
+
+    def cpu_of(self) -> dict[str, CpuUse]:
+        """The CPU time each service that has exited said it used (a killed one says nothing)."""
+        said = {name: from_output(path.read_text(errors="replace")) for name, path in self.stdout.items()
+                if path.exists()}
+        return {name: use for name, use in said.items() if use is not None}
 
     def failed(self) -> list[str]:
         return [name for name, proc in self.procs.items() if proc.poll() not in (None, 0)]
@@ -287,7 +295,9 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
                                               forget_key)
         report = failure_report(services, failed) if services else ""
         codes = {name: services.returncode(name) for name in failed}
-    return msgspec.structs.replace(outcome(mcap, report, codes, caught), rss_mb=services.rss_mb if services else {})
+        cpu = services.cpu_of() if services else {}
+    return msgspec.structs.replace(outcome(mcap, report, codes, caught), rss_mb=services.rss_mb if services else {},
+                                   cpu=cpu)
 
 
 def supervised(start: Callable[[], Where], run_id: str, steps: int,

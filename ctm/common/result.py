@@ -57,6 +57,13 @@ class Departure(Part):
     tick: int
 
 
+class CpuUse(Part):
+    """The CPU time one service used over its run [s], as the launcher sampled it from outside."""
+
+    total_s: float
+    pools: dict[str, float]  # its threads' CPU seconds by pool: `main` (the service's loop) and Zenoh's by name
+
+
 class RunResult(Part, omit_defaults=True):
     """One run, evaluated from its log (or, for `--inproc`, from its trace). What a run does not
     have (a log, a round trip, a failure) is left out of its JSON."""
@@ -83,6 +90,7 @@ class RunResult(Part, omit_defaults=True):
     problems: list[str] = []  # the log is damaged, one line per problem
     placement: dict[str, str] = {}  # service → agent, for placed runs
     rss_mb: dict[str, float] = {}  # peak resident memory of each service
+    cpu: dict[str, CpuUse] = {}  # CPU time of each service (services of this machine)
     failed: dict[str, int | None] = {}  # services that did not exit 0 → their exit code
     failure: str | None = None  # what the failed services said
     signal: int | None = None  # the signal that stopped the run

@@ -52,6 +52,8 @@ KeyOpt = Annotated[Optional[Path], typer.Option(
                                               "recorder (`ctm key --out FILE` makes one)")]
 DriveOpt = Annotated[Optional[str], typer.Option(
     "--drive", help="the drive behind the gateway: a name from `ctm drives`, or module:Class (sets plant.drive)")]
+CpuReportOpt = Annotated[bool, typer.Option(
+    "--cpu-report", hidden=True, help="print the CPU time this service used, as a `cpu` JSON line on stdout at exit")]
 PriorityOpt = Annotated[int, typer.Option("--rt-priority", min=0, max=99,
                                           help="SCHED_FIFO priority in realtime runs (0: normal scheduling)")]
 
@@ -76,7 +78,7 @@ def run_key(path: Path | None, run: str) -> bytes:
 
 def _serve(service: str, body: Callable[[Scenario, zenoh.Config, bytes], None], source: str, sets: list[str] | None,
            run: str, connect: list[str] | None, listen: list[str] | None, config: Path | None, key_file: Path | None,
-           priority: int = 0) -> None:
+           priority: int = 0, cpu_report: bool = False) -> None:
     """Run `body` with the scenario, Zenoh config and run key; every failure becomes a message and an exit code."""
     import zenoh  # here, not at the top: the rest of `ctm` should not pay for importing it
 
@@ -103,6 +105,10 @@ def _serve(service: str, body: Callable[[Scenario, zenoh.Config, bytes], None], 
     if message:
         err_console.print(f"[red]{service}:[/red] {escape(message)}", highlight=False)
         sys.stderr.flush()
+    if cpu_report:
+        from ctm.runtime.cputime import report_line
+
+        print(report_line(), flush=True)
     raise typer.Exit(code)
 
 
@@ -111,25 +117,26 @@ def plant(scenario: ScenarioArg, run: RunOpt, set_: SetOpt = None, connect: Conn
           listen: ListenOpt = None, config: ConfigOpt = None, key_file: KeyOpt = None, peer_timeout: TimeoutOpt = 10.0,
           drive: DriveOpt = None,
           progress: Annotated[bool, typer.Option(help="print `progress <tick> <ticks>` lines on stdout")] = False,
-          rt_priority: PriorityOpt = RT_PRIORITY) -> None:
+          rt_priority: PriorityOpt = RT_PRIORITY, cpu_report: CpuReportOpt = False) -> None:
     """The gateway runtime with the scenario's drive behind it: publishes State (and Truth, from a
     simulator), applies Torque."""
     from ctm.services.gateway.service import main
 
     sets = [*(set_ or []), *([f"plant.drive={drive}"] if drive else [])]
     _serve("plant", lambda s, c, k: main(s, c, run, k, peer_timeout, progress), scenario, sets, run, connect, listen,
-           config, key_file, rt_priority)
+           config, key_file, rt_priority, cpu_report)
 
 
 @serve.command()
 def controller(scenario: ScenarioArg, run: RunOpt, set_: SetOpt = None, connect: ConnectOpt = None,
                listen: ListenOpt = None, config: ConfigOpt = None, key_file: KeyOpt = None,
-               peer_timeout: TimeoutOpt = 10.0, rt_priority: PriorityOpt = RT_PRIORITY) -> None:
+               peer_timeout: TimeoutOpt = 10.0, rt_priority: PriorityOpt = RT_PRIORITY,
+               cpu_report: CpuReportOpt = False) -> None:
     """The controller: one Torque and one Telemetry per State."""
     from ctm.services.controller.service import main
 
     _serve("controller", lambda s, c, k: main(s, c, run, k, peer_timeout), scenario, set_, run, connect, listen,
-           config, key_file, rt_priority)
+           config, key_file, rt_priority, cpu_report)
 
 
 @serve.command()
@@ -138,13 +145,13 @@ def recorder(scenario: ScenarioArg, run: RunOpt,
              set_: SetOpt = None, connect: ConnectOpt = None,
              listen: ListenOpt = None, config: ConfigOpt = None, key_file: KeyOpt = None,
              peer_timeout: TimeoutOpt = 10.0,
-             live: LiveOpt = None,
+             live: LiveOpt = None, cpu_report: CpuReportOpt = False,
              ) -> None:
     """The recorder: everything the run publishes into one MCAP (and, with --live, to Foxglove)."""
     from ctm.services.recorder.service import main
 
     _serve("recorder", lambda s, c, k: main(s, c, run, out, k, peer_timeout, live), scenario, set_, run, connect,
-           listen, config, key_file)
+           listen, config, key_file, cpu_report=cpu_report)
 
 
 if __name__ == "__main__":

@@ -8,12 +8,17 @@ directories, alternating for --rounds rounds so that whatever else loads the mac
 Per run it reports the run's own wall time where it ran (`seconds` in results.csv) and what each
 way adds on top of it (wall time × runs at a time / runs − that).
 
-    python benchmarks/campaign.py [--runs 8] [--seconds 2] [--rounds 2] [--inproc]
+With --concurrency, it runs the local pool only, at each number of runs at a time given (alternating,
+round by round), and reports runs per minute against it: where this machine's throughput peaks, which
+`default_workers` should give.
+
+    python benchmarks/campaign.py [--runs 8] [--seconds 2] [--rounds 2] [--inproc] [--concurrency 1,2,3,4]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import tempfile
 import time
@@ -48,8 +53,12 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=2.0, help="simulated duration of each run")
     parser.add_argument("--rounds", type=int, default=2, help="local and cluster campaigns, alternating")
     parser.add_argument("--inproc", action="store_true", help="plant and controller in one process, no Zenoh")
+    parser.add_argument("--concurrency", help="runs at a time to compare in the local pool, e.g. 1,2,3,4")
     args = parser.parse_args()
     backend = "inproc" if args.inproc else "zenoh"
+    if args.concurrency:
+        sweep(backend, [int(n) for n in args.concurrency.split(",")], args)
+        return
     slots = default_workers(backend)
     figures: dict[str, list[tuple[float, list[RunRecord]]]] = {"local": [], "cluster": []}
     # As the README starts workers: not daemonic, so that the runs go to processes of their own.
@@ -63,6 +72,23 @@ def main() -> None:
             for name, where in ways.items():
                 figures[name].append(timed_round(spec, Path(tmp) / f"{name}-{i}", where))
     report(figures, backend, slots, args)
+
+
+def sweep(backend: str, concurrency: list[int], args) -> None:
+    """Runs per minute of the local pool at each number of runs at a time, rounds alternating."""
+    figures: dict[int, list[tuple[float, list[RunRecord]]]] = {n: [] for n in concurrency}
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = campaign_file(Path(tmp), args.runs, args.seconds)
+        for i in range(args.rounds):
+            for n in concurrency:
+                figures[n].append(timed_round(spec, Path(tmp) / f"{n}-{i}", Local(backend, n)))
+    print(f"paper-2link campaigns of {args.runs} runs × {args.seconds:g} s, {backend}, {args.rounds} rounds "
+          f"alternating; default_workers gives {default_workers(backend)} on {os.cpu_count()} cores:")
+    for n, rounds in figures.items():
+        failed = sum(o.status != "done" for _, outcomes in rounds for o in outcomes)
+        rates = [60 * len(outcomes) / wall for wall, outcomes in rounds]
+        print(f"  {n} at a time: {statistics.median(rates):6.1f} runs/min (rounds: "
+              f"{', '.join(f'{r:.1f}' for r in rates)})" + (f"; {failed} NOT DONE" if failed else ""))
 
 
 def report(figures: dict[str, list[tuple[float, list[RunRecord]]]], backend: str, slots: int, args) -> None:

@@ -40,6 +40,7 @@ def test_evaluate_gives_exactly_what_a_distributed_run_printed(tmp_path: Path) -
     run_metrics, = json_lines(ran.stdout)
     assert set(run_metrics.pop("rss_mb")) == {"plant", "controller", "recorder"}  # of the run, not its log
     assert set(run_metrics.pop("cpu")) == {"plant", "controller", "recorder"}
+    run_metrics.pop("ticks_per_s", None)  # the plant's pace, as the launcher saw it
     evaluated = cli("evaluate", run_metrics["mcap"], "--json")
     assert evaluated.exit_code == 0, evaluated.output
     assert json_lines(evaluated.stdout) == [run_metrics]  # exact, "mcap" included

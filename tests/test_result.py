@@ -37,7 +37,8 @@ def test_ctm_run_and_evaluate_json_validate_against_the_exported_result_schema(t
     jsonschema.validate(json.loads(evaluated.stdout), result_schema)
     # The log alone gives the run's figures; only what the launcher saw of the processes is not in it.
     assert from_json(evaluated.stdout) == ran.__class__(**{**{f: getattr(ran, f) for f in ran.__struct_fields__},
-                                                          "rss_mb": {}, "cpu": {}})
+                                                          "rss_mb": {}, "cpu": {},
+                                                          "ticks_per_s": None})
 
 
 @pytest.mark.processes

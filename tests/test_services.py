@@ -51,7 +51,7 @@ def assert_reproduces_inproc(result: RunResult, scenario) -> None:
     for field in FIELDS:
         np.testing.assert_allclose(getattr(log.trace, field), getattr(reference, field), rtol=0, atol=1e-9,
                                    err_msg=field)
-    assert msgspec.structs.replace(result, mcap=None, rss_mb={}, cpu={}) == evaluate(reference)
+    assert msgspec.structs.replace(result, mcap=None, rss_mb={}, cpu={}, ticks_per_s=None) == evaluate(reference)
 
 
 def test_two_lockstep_runs_at_once_each_reproduce_the_inprocess_run(tmp_path: Path) -> None:

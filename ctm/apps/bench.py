@@ -200,7 +200,9 @@ def lockstep(scenario: Scenario, out: Path) -> dict:
         started = time.perf_counter()
         runs.append(run_distributed(chosen, out, progress=False))
         spans.append(time.perf_counter() - started)
-    ticks_per_s = ticks / (spans[1] - spans[0])
+    # The long run's pace from the plant's progress (start-up and ending left out); else the long run
+    # minus the short.
+    ticks_per_s = runs[1].ticks_per_s or ticks / (spans[1] - spans[0])
     bound = 1.0 / (1.0 / inproc + 1.0 / round_trips)  # a tick's computing and its round trip, in series
     factor = ticks_per_s * long.period
     cpu = cpu_per_tick(runs[0], runs[1], ticks)

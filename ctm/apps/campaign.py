@@ -294,7 +294,7 @@ def finish(run: Run, future: Future, pool: Pool) -> RunRecord:
 
 # -------------------------------------------------------------------------------------- results
 
-MACHINE_FIGURES = ("rss_mb", "cpu")  # what a run measured of the machine, not of the experiment: not in results.csv
+MACHINE_FIGURES = ("rss_mb", "cpu", "ticks_per_s")  # what a run measured of the machine, not of the experiment: not in results.csv
 
 
 def rows_of(campaign: Campaign, outcomes: Sequence[RunRecord]) -> list[dict]:

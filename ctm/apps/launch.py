@@ -122,6 +122,7 @@ class Services:
         self.procs = {name: Service(arguments, self.stdout[name], self.stderr[name])
                       for name, arguments in args.items()}
         self.tick = 0
+        self.ticked: list[tuple[float, int]] = []  # (monotonic s, tick) of each progress line as it came
         self.rss_mb: dict[str, float] = {}
         if "plant" in self.procs:
             threading.Thread(target=self._read_progress, daemon=True).start()
@@ -144,6 +145,16 @@ class Services:
                 partial = ""
                 if word == "progress":
                     self.tick = int(rest.split()[0])
+                    self.ticked.append((time.monotonic(), self.tick))
+
+    @property
+    def ticks_per_s(self) -> float | None:
+        """The plant's ticks per second from its first progress line (tick 1) to its last: the run's
+        pace without its start-up and ending (None: too short a run to tell)."""
+        if len(self.ticked) < 2 or self.ticked[-1][0] <= self.ticked[0][0]:
+            return None
+        (started, first), (last_seen, last) = self.ticked[0], self.ticked[-1]
+        return (last - first) / (last_seen - started)
 
     def sample_rss(self) -> None:
         """Each running service's peak resident memory so far [MB] (Linux's VmHWM), kept in `rss_mb`."""
@@ -297,7 +308,7 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
         codes = {name: services.returncode(name) for name in failed}
         cpu = services.cpu_of() if services else {}
     return msgspec.structs.replace(outcome(mcap, report, codes, caught), rss_mb=services.rss_mb if services else {},
-                                   cpu=cpu)
+                                   cpu=cpu, ticks_per_s=services.ticks_per_s if services else None)
 
 
 def supervised(start: Callable[[], Where], run_id: str, steps: int,

@@ -91,6 +91,7 @@ class RunResult(Part, omit_defaults=True):
     placement: dict[str, str] = {}  # service → agent, for placed runs
     rss_mb: dict[str, float] = {}  # peak resident memory of each service
     cpu: dict[str, CpuUse] = {}  # CPU time of each service (services of this machine)
+    ticks_per_s: float | None = None  # the plant's pace between its first and last progress line (this machine)
     failed: dict[str, int | None] = {}  # services that did not exit 0 → their exit code
     failure: str | None = None  # what the failed services said
     signal: int | None = None  # the signal that stopped the run

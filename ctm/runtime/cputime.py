@@ -3,7 +3,8 @@ line in which a service says it as it exits (`ctm serve --cpu-report`), for its 
 
 A service's loop runs in its main thread; Zenoh's runtime runs in threads of its own, named by
 their pool (`rx-0`, `tx-0`, `net-0`, `app-0`, `acc-0` …); zenoh-python runs the subscribers'
-Python callbacks in threads it starts unnamed (they carry the interpreter's name, `python`).
+Python callbacks in threads it starts unnamed, which end with the session: what they used is
+`ended` (the process's total less its live threads').
 Read once, at the end, it costs the loop nothing.
 """
 
@@ -51,7 +52,9 @@ def pools() -> dict[str, float]:
 def own_use() -> CpuUse:
     """The CPU time this process has used so far, every thread's (ended ones too), and by pool."""
     usage = resource.getrusage(resource.RUSAGE_SELF)
-    return CpuUse(total_s=usage.ru_utime + usage.ru_stime, pools=pools())
+    total, live = usage.ru_utime + usage.ru_stime, pools()
+    # Threads that have ended (zenoh-python's callback threads end with the session) are only in the total.
+    return CpuUse(total_s=total, pools={**live, "ended": max(0.0, total - sum(live.values()))})
 
 
 def report_line() -> str:

@@ -65,6 +65,21 @@ MISMATCH_LINGER_S = 2.0  # how long a service that refused a peer's scenario sti
 LINK_SETTLE_S = 0.05  # how long a node that saw a peer go looks whether its links went too
 
 
+# Zenoh's runtime, for a lockstep service: all its pools (accept, rx, tx, net) handed over to one
+# thread. A lockstep tick is one message in and one or two out, never two at once, so more threads
+# only add wake-ups between them: measured, 15 % less CPU per tick over the three services (see the
+# README's Speed). Realtime keeps Zenoh's default pools.
+LOCKSTEP_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), rx: (handover: app), "
+                    "net: (handover: app))")
+
+
+def size_runtime(mode: str, env: dict[str, str] | os._Environ = os.environ) -> None:
+    """Size Zenoh's runtime for `mode`, before this process opens its first session (Zenoh reads
+    ZENOH_RUNTIME then); one that the environment gives already is kept."""
+    if mode == "lockstep":
+        env.setdefault("ZENOH_RUNTIME", LOCKSTEP_RUNTIME)
+
+
 class PeerError(RuntimeError):
     """The service cannot go on: a peer is missing, incompatible or gone. The text says which."""
 

@@ -83,13 +83,14 @@ def _serve(service: str, body: Callable[[Scenario, zenoh.Config, bytes], None], 
     import zenoh  # here, not at the top: the rest of `ctm` should not pay for importing it
 
     from ctm.common.drive import DriveFault
-    from ctm.runtime.transport import PeerError, Stopped, zenoh_config
+    from ctm.runtime.transport import PeerError, Stopped, size_runtime, zenoh_config
 
     code, message = 0, ""
     try:
         check_run_id(run)
         scenario = scenario_of(source, sets)
         key = run_key(key_file, run)
+        size_runtime(scenario.clock.mode)
         # Before the session opens: its threads inherit the scheduling.
         with realtime_priority(priority if scenario.clock.mode == "realtime" else 0) as refused:
             if refused:

@@ -69,7 +69,9 @@ BACKENDS: dict[str, Execute] = {"zenoh": execute_zenoh, "inproc": execute_inproc
 
 
 # One lockstep run over Zenoh keeps ~1.3 cores busy (plant, controller, recorder; measured with
-# paper-2link). On 2 cores, 6 runs of 5 s took 41 s one at a time, 33 s two at a time, 35 s three.
+# paper-2link). On 2 cores, 6 runs of 5 s took 41 s one at a time, 33 s two at a time, 35 s three;
+# later, loaded by other work, `benchmarks/campaign.py --concurrency 1,2,3,4` gave 8.7, 14.4, 13.4
+# and 14.2 runs per minute: two at a time is at the peak within the noise.
 CORES_PER_DISTRIBUTED_RUN = 1.3
 
 

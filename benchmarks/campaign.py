@@ -9,10 +9,10 @@ Per run it reports the run's own wall time where it ran (`seconds` in results.cs
 way adds on top of it (wall time × runs at a time / runs − that).
 
 With --concurrency, it runs the local pool only, at each number of runs at a time given (alternating,
-round by round), and reports runs per minute against it: where this machine's throughput peaks, which
-`default_workers` should give.
+round by round; `auto`: as a campaign chooses it, by measured throughput), and reports runs per
+minute against it.
 
-    python benchmarks/campaign.py [--runs 8] [--seconds 2] [--rounds 2] [--inproc] [--concurrency 1,2,3,4]
+    python benchmarks/campaign.py [--runs 8] [--seconds 2] [--rounds 2] [--inproc] [--concurrency 1,2,3,auto]
 """
 
 from __future__ import annotations
@@ -53,11 +53,12 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=2.0, help="simulated duration of each run")
     parser.add_argument("--rounds", type=int, default=2, help="local and cluster campaigns, alternating")
     parser.add_argument("--inproc", action="store_true", help="plant and controller in one process, no Zenoh")
-    parser.add_argument("--concurrency", help="runs at a time to compare in the local pool, e.g. 1,2,3,4")
+    parser.add_argument("--concurrency", help="runs at a time to compare in the local pool, e.g. 1,2,3,4; "
+                                              "`auto`: as many as measured throughput says (a campaign's default)")
     args = parser.parse_args()
     backend = "inproc" if args.inproc else "zenoh"
     if args.concurrency:
-        sweep(backend, [int(n) for n in args.concurrency.split(",")], args)
+        sweep(backend, [None if n == "auto" else int(n) for n in args.concurrency.split(",")], args)
         return
     slots = default_workers(backend)
     figures: dict[str, list[tuple[float, list[RunRecord]]]] = {"local": [], "cluster": []}
@@ -74,9 +75,10 @@ def main() -> None:
     report(figures, backend, slots, args)
 
 
-def sweep(backend: str, concurrency: list[int], args) -> None:
-    """Runs per minute of the local pool at each number of runs at a time, rounds alternating."""
-    figures: dict[int, list[tuple[float, list[RunRecord]]]] = {n: [] for n in concurrency}
+def sweep(backend: str, concurrency: list[int | None], args) -> None:
+    """Runs per minute of the local pool at each number of runs at a time (None: chosen by measured
+    throughput), rounds alternating."""
+    figures: dict[int | None, list[tuple[float, list[RunRecord]]]] = {n: [] for n in concurrency}
     with tempfile.TemporaryDirectory() as tmp:
         spec = campaign_file(Path(tmp), args.runs, args.seconds)
         for i in range(args.rounds):
@@ -87,7 +89,7 @@ def sweep(backend: str, concurrency: list[int], args) -> None:
     for n, rounds in figures.items():
         failed = sum(o.status != "done" for _, outcomes in rounds for o in outcomes)
         rates = [60 * len(outcomes) / wall for wall, outcomes in rounds]
-        print(f"  {n} at a time: {statistics.median(rates):6.1f} runs/min (rounds: "
+        print(f"  {Local(backend, n)}: {statistics.median(rates):6.1f} runs/min (rounds: "
               f"{', '.join(f'{r:.1f}' for r in rates)})" + (f"; {failed} NOT DONE" if failed else ""))
 
 

@@ -46,7 +46,7 @@ from ctm.common.statistics import dotted, flatten, group, joint_column, spread
 from ctm.common.result import RunResult, as_dict
 from ctm.runtime.output import done, err_console, fail
 from ctm.apps.evaluate import evaluate_log
-from ctm.apps.pool import Local, Pool, Run, Workers, default_workers, mcap_path, one_line
+from ctm.apps.pool import Local, Pool, Run, Workers, mcap_path, one_line
 from ctm.runtime.log import LogError
 from ctm.apps.tables import ROWS
 
@@ -234,7 +234,7 @@ def progress_bar(console: Console) -> Progress:
 def where_of(backend: str, workers: int | None, scheduler: str | None) -> Workers:
     """This machine's process pool, or the Dask cluster behind `scheduler`."""
     if scheduler is None:
-        return Local(backend, workers or default_workers(backend))
+        return Local(backend, workers)
     from ctm.apps.cluster import Cluster
 
     return Cluster(scheduler, backend, workers)

@@ -8,7 +8,7 @@ import os
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from contextlib import AbstractContextManager, contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Callable, Iterator, Protocol
@@ -81,6 +81,38 @@ def default_workers(backend: str) -> int:
     return max(1, cores if backend == "inproc" else round(cores / CORES_PER_DISTRIBUTED_RUN))
 
 
+class Throughput:
+    """Runs at a time over Zenoh, chosen by measured throughput: lockstep runs are deterministic, so
+    how many share the machine changes only how soon they are done. Starting at `start`, each level
+    is measured over as many finished runs as it runs at once (simulated seconds done per second);
+    the next level up is tried while each does `GAIN` better than the one below, up to `most`; then
+    the campaign settles on the best level measured."""
+
+    GAIN = 1.05
+
+    def __init__(self, start: int, most: int, clock: Callable[[], float] = time.monotonic) -> None:
+        self.level, self.most, self.clock = max(1, start), max(1, most, start), clock
+        self.rates: dict[int, float] = {}  # level → simulated seconds done per second
+        self.settled = self.level >= self.most
+        self._since, self._done, self._runs = clock(), 0.0, 0
+
+    def finished(self, simulated_s: float) -> None:
+        """A run of `simulated_s` seconds finished."""
+        if self.settled:
+            return
+        self._done, self._runs = self._done + simulated_s, self._runs + 1
+        if self._runs < self.level:
+            return
+        now = self.clock()
+        self.rates[self.level] = self._done / max(now - self._since, 1e-9)
+        below = self.rates.get(self.level - 1)
+        if below is not None and self.rates[self.level] < self.GAIN * below or self.level >= self.most:
+            self.level, self.settled = max(self.rates, key=self.rates.__getitem__), True
+        else:
+            self.level += 1
+        self._since, self._done, self._runs = now, 0.0, 0
+
+
 Attempted = tuple[RunResult | None, str, float]  # what `attempt` gives: the result, the error, seconds
 
 
@@ -123,18 +155,29 @@ class Workers(Protocol):
 
 @dataclass(frozen=True)
 class Local:
-    """Runs in spawned processes of this machine, `workers` at a time."""
+    """Runs in spawned processes of this machine, `workers` at a time; None: one per core in
+    process, and over Zenoh as many as measured throughput says (`Throughput`, from
+    `default_workers` up to two per core)."""
 
     backend: str
-    workers: int
+    workers: int | None = None
 
     def __str__(self) -> str:
-        return f"{self.backend}, {self.workers} at a time"
+        if self.workers is None and self.backend == "zenoh":
+            return f"{self.backend}, {default_workers(self.backend)} or more at a time, by measured throughput"
+        return f"{self.backend}, {self.workers or default_workers(self.backend)} at a time"
+
+    def throughput(self) -> Throughput:
+        if self.workers is not None or self.backend != "zenoh":
+            fixed = self.workers or default_workers(self.backend)
+            return Throughput(fixed, fixed)
+        return Throughput(default_workers(self.backend), 2 * (os.cpu_count() or 1))
 
     @contextmanager
     def open(self, out_dir: Path) -> Iterator[Pool]:
-        with ProcessPoolExecutor(max(1, self.workers), mp_context=get_context("spawn")) as executor:
-            yield LocalPool(self, executor, out_dir)
+        chosen = self.throughput()
+        with ProcessPoolExecutor(chosen.most, mp_context=get_context("spawn")) as executor:
+            yield LocalPool(self, executor, out_dir, chosen)
 
 
 @dataclass(frozen=True)
@@ -142,14 +185,16 @@ class LocalPool:
     where: Local
     executor: ProcessPoolExecutor
     out_dir: Path
+    chosen: Throughput = field(default_factory=lambda: Throughput(1, 1))
 
     def slots(self) -> int:
-        return max(1, self.where.workers)
+        return self.chosen.level
 
     def submit(self, run: Run) -> Future:
         return self.executor.submit(attempt, self.where.backend, run.scenario, self.out_dir, run.run_id)
 
     def collect(self, run: Run, value: object) -> Attempted:
+        self.chosen.finished(run.scenario.duration)
         return value  # the worker process wrote the MCAP where it belongs
 
     def shutdown(self) -> None:

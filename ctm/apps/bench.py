@@ -217,7 +217,8 @@ def lockstep(scenario: Scenario, out: Path) -> dict:
 
 def cpu_per_tick(short: RunResult, long: RunResult, ticks: int) -> dict[str, float]:
     """Each service's CPU time per tick [µs] (start-up taken out: the long run minus the short), and `all`."""
-    per_tick = {name: 1e6 * (long.cpu[name].total_s - short.cpu[name].total_s) / ticks for name in long.cpu}
+    per_tick = {name: 1e6 * (long.cpu[name].total_s - short.cpu[name].total_s) / ticks
+                for name in long.cpu if name in short.cpu}
     return {**per_tick, "all": sum(per_tick.values())}
 
 
@@ -225,7 +226,7 @@ def pools_per_tick(short: RunResult, long: RunResult, ticks: int) -> dict[str, d
     """Each service's CPU time per tick [µs] by thread pool: `main` (its loop) and Zenoh's."""
     return {name: {pool: 1e6 * (seconds - short.cpu[name].pools.get(pool, 0.0)) / ticks
                    for pool, seconds in sorted(use.pools.items())}
-            for name, use in long.cpu.items()}
+            for name, use in long.cpu.items() if name in short.cpu}
 
 
 def bench(scenario: Scenario, parts: tuple[str, ...], rt_priority: int = RT_PRIORITY,

@@ -66,9 +66,9 @@ LINK_SETTLE_S = 0.05  # how long a node that saw a peer go looks whether its lin
 
 
 # Zenoh's runtime, for a lockstep service: all its pools (accept, rx, tx, net) handed over to one
-# thread. A lockstep tick is one message in and one or two out, never two at once, so more threads
-# only add wake-ups between them: measured, 15 % less CPU per tick over the three services (see the
-# README's Speed). Realtime keeps Zenoh's default pools.
+# thread. A lockstep service handles a few small messages a tick, one after the other, so more
+# threads only add wake-ups between them: measured, ~15 % less CPU per tick over the three services
+# (the README's Speed). Realtime keeps Zenoh's default pools.
 LOCKSTEP_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), rx: (handover: app), "
                     "net: (handover: app))")
 

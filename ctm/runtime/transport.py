@@ -22,6 +22,7 @@ import gc
 import json
 import math
 import queue
+import os
 import sys
 import threading
 import time

@@ -56,7 +56,7 @@ def main() -> None:
         spec.write_bytes(to_json(scenario))
         write_key(key, RUN)
         services = Services(commands(spec, RUN, root / f"{RUN}.mcap", endpoint, 30.0, key), root)
-        arm = [sys.executable, "-m", "ctm.cli", "arm", RUN, "--key-file", str(key), "--connect", endpoint]
+        arm = [sys.executable, "-m", "ctm.entry", "arm", RUN, "--key-file", str(key), "--connect", endpoint]
         try:
             while services.tick < 2000:
                 time.sleep(0.05)

@@ -2,11 +2,6 @@
 
 from __future__ import annotations
 
-if __name__ == "__main__":  # `python -m ctm.cli`: as the `ctm` executable, `arm` before the imports below
-    from ctm.entry import main
-
-    main()
-
 import json
 import math
 from enum import Enum
@@ -394,3 +389,7 @@ from ctm.apps import excite as _excite, identify as _identify, replay as _replay
 app.command("excite")(_excite.command)
 app.command("identify")(_identify.command)
 app.command("replay")(_replay.command)
+
+
+if __name__ == "__main__":  # `python -m ctm.cli` (`python -m ctm.entry` is the `ctm` executable itself)
+    app()

@@ -15,3 +15,7 @@ def main() -> None:
     from ctm.cli import app
 
     app()
+
+
+if __name__ == "__main__":  # `python -m ctm.entry arm …`: what the `ctm` executable runs, for tests and benchmarks
+    main()

@@ -373,8 +373,10 @@ def test_a_geared_servo_in_vendor_units_tracks_as_the_simulator_and_wrong_units_
     assert geared["outcome"] in ("ok", "degraded"), (geared.get("reason"), out.stderr)
     ratio = np.array(geared["rms_tracking_error"]) / np.array(baseline["rms_tracking_error"])
     assert np.all((0.9 < ratio) & (ratio < 1.1)), (geared["rms_tracking_error"], baseline["rms_tracking_error"])
-    # Refused before tick 0: the plant exits 2 with one line, the run has no tick to log.
-    assert not wrong and refused.returncode == 1 and "plant exited with 2" in refused.stderr, refused.stderr
+    # Refused before tick 0: the plant exits 2 with one line; the recorder finalises a log without a
+    # tick, whose outcome is `aborted` with the plant's reason (exit 3).
+    assert refused.returncode == 3 and "plant exited with 2" in refused.stderr, refused.stderr
+    assert wrong["outcome"] == "aborted" and wrong["steps"] == 0 and "0x6064 = 20861 increments" in wrong["reason"]
     said_by_plant = "".join(refused.stderr.split())  # the console wraps long lines, wherever
     assert "".join(("joint joint1 (node 1): 0x6064 = 20861 increments reads q = 0.0125 rad, the scenario starts at "
                     "initial.q = 0.1 rad").split()) in said_by_plant, refused.stderr

@@ -262,10 +262,10 @@ def test_a_lockstep_run_over_zenoh_on_an_identified_model_reproduces_the_inproce
     path.write_bytes(msgspec.toml.encode(model_of(robot, truth)))
     scenario = load_scenario("paper-panda6", ["duration=0.3", "control.method=OB", f"control.model={path}"])
     result = run_distributed(scenario, tmp_path, progress=False)
-    log, reference = read_log(Path(result["mcap"])), run_inproc(scenario)
+    log, reference = read_log(Path(result.mcap)), run_inproc(scenario)
     for field in ("q", "dq_hat", "tau"):
         np.testing.assert_allclose(getattr(log.trace, field), getattr(reference, field), rtol=0, atol=1e-9, err_msg=field)
-    assert result["model"]["robot"] == "panda6" and log.trace.scenario.control.model == scenario.control.model
+    assert result.model.robot == "panda6" and log.trace.scenario.control.model == scenario.control.model
 
 
 def test_ctm_identify_on_an_excitation_log_writes_a_model_the_controller_runs_on(tmp_path):

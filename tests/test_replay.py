@@ -161,7 +161,7 @@ def test_strangers_tokens_before_and_during_a_run_change_nothing_and_are_logged(
                 token = stranger.liveliness().declare_token(token_key("recorder", run, "feedfacecafe"))
                 time.sleep(0.2)
                 token.undeclare()
-            result = future.result(timeout=300)
+            result = as_dict(future.result(timeout=300))
         for token in held:
             token.undeclare()
     assert_figures_of_inproc(result, scenario)

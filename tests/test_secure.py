@@ -18,7 +18,7 @@ import pytest
 import zenoh
 
 from ctm.common.messages import CODECS, Event, Torque
-from loaded import LOADED
+from loaded import LOADED, RATE_HZ
 from ctm.common.scenario import load_scenario, to_json
 from ctm.apps.launch import Services, free_port
 from ctm.runtime.log import read_log
@@ -167,7 +167,7 @@ def test_only_the_holders_of_the_right_certificates_can_connect_drive_listen_or_
     # recorder, not given the run's key with it, logged its note as forged rather than as the run's.
     forged = [e["detail"] for e in log.events if e["kind"] == "forged" and e["source"] == "recorder"]
     assert any("on event" in detail for detail in forged) and not any(e["kind"] == "note" for e in log.events)
-    assert heard["recorder"] > 100 and heard["intruder"] == 0
+    assert heard["recorder"] > 0.3 * RATE_HZ / 3 and heard["intruder"] == 0  # a third of the 0.3 s's States
     assert operator.returncode == 1 and "not in the safe state" in operator_err  # it reached the plant
     assert recorder_arms.returncode == 1 and "no plant of this run answered" in recorder_err
 

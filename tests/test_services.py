@@ -37,6 +37,7 @@ from ctm.apps.launch import LaunchError, Services, commands, free_port, run_dist
 from ctm.runtime.log import read_log
 from ctm.runtime.runkey import read_key, write_key
 from ctm.runtime.transport import open_node, zenoh_config
+from loaded import RATE_HZ
 from test_transport import state
 
 TICK_KINDS = ("state", "torque", "telemetry", "truth")
@@ -367,15 +368,17 @@ def test_ctm_arm_asks_until_the_plant_is_known_and_takes_only_its_sealed_answer(
 @pytest.mark.realtime
 def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state_and_the_controller_resumes_bumpless(
         tmp_path: Path) -> None:
-    # 20 s outlast two `ctm arm` calls (~3.5 s each with both cores hogged, ~2 s idle: 8 s was too
-    # short under load); a 0.2 s watchdog is tripped by the 0.5 s stop, never by this
-    # busy machine's ordinary streaks of misses.
-    scenario = load_scenario("paper-2link", ["duration=20", "clock.mode=realtime", *PATIENT_WATCHDOG])
+    # 25 s outlast three `ctm arm` calls (~3.5 s each with both cores hogged, ~2 s idle; with the
+    # suite beside two busy loops 20 s at 1 kHz ran out before the third), at the rate of
+    # tests/loaded.py; a 0.2 s watchdog is tripped by the 0.5 s stop, never by this busy machine's
+    # ordinary streaks of misses.
+    scenario = load_scenario("paper-2link", ["duration=25", "clock.mode=realtime", f"clock.rate={RATE_HZ:g}",
+                                             *PATIENT_WATCHDOG])
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     # A timeout longer than the run's: an answer ends the wait at once, and there must be one.
     arm = [sys.executable, "-m", "ctm.cli", "arm", "rearmed", "--connect", endpoint, "--timeout", "20",
            "--key-file", str(tmp_path / "run.key")]
-    with started_run(tmp_path, "rearmed", scenario, 2500, endpoint) as (services, mcap):
+    with started_run(tmp_path, "rearmed", scenario, round(2.5 * RATE_HZ), endpoint) as (services, mcap):
         policies = {name: os.sched_getscheduler(proc.pid) for name, proc in services.procs.items()}
         nothing = subprocess.run(arm, capture_output=True, text=True, timeout=60)
         assert nothing.returncode == 1 and "not in the safe state" in nothing.stderr

@@ -429,7 +429,7 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state_and_the_controlle
     assert trace.safe[held].all() and not trace.safe[trace.seq >= rearmed].any()
     assert held.sum() > 0 and np.ptp(trace.u_psi[held], axis=0).max() == 0.0
     error = np.abs(trace.q_d - trace.q)
-    second_after = (trace.seq > rearmed) & (trace.seq <= rearmed + 1000)
+    second_after = (trace.seq > rearmed) & (trace.seq <= rearmed + round(1.0 / scenario.period))
     worst_after, worst_before = error[second_after].max(), error[trace.seq < stopped_at].max()
     assert worst_after <= 4 * worst_before, (worst_after, worst_before)
     steps = np.abs(np.diff(trace.tau_applied[trace.seq >= rearmed], axis=0))

@@ -6,9 +6,7 @@ no run key, the agent does nothing it asks, and the run's figures are the in-pro
 from __future__ import annotations
 
 import json
-import queue
 import subprocess
-import threading
 import time
 from pathlib import Path
 
@@ -28,37 +26,23 @@ from ctm.common.result import as_dict
 from ctm.common.scenario import load_scenario, to_json
 from ctm.runtime.runkey import write_fleet_key
 from ctm.runtime.transport import zenoh_config
+from eavesdropper import Eavesdropper, heard_of
 from test_agent import CTM, assert_metrics_equal, start, terminate
 
-Heard = tuple[str, bytes, bytes | None]  # key expression, payload, attachment
-
-
-class Stranger:
+class Stranger(Eavesdropper):
     """A session that hears every request to the agents and replays each, from a thread of its own."""
 
     def __init__(self, endpoint: str) -> None:
-        self.session = zenoh.open(zenoh_config(connect=[endpoint], env={}))
-        self.heard: queue.SimpleQueue[Heard] = queue.SimpleQueue()
-        self.captured: list[Heard] = []
+        super().__init__(endpoint)
         self.answers: list[bytes | str] = []  # to its replays: sealed payloads, or refusals
-        self.stopping = threading.Event()
-        self.queryable = self.session.declare_queryable("ctm/agent/**", lambda query: self.heard.put((
-            str(query.key_expr), b"" if query.payload is None else query.payload.to_bytes(),
-            None if query.attachment is None else query.attachment.to_bytes())),
-            allowed_origin=zenoh.Locality.REMOTE)  # not its own requests
-        self.thread = threading.Thread(target=self._replay, daemon=True)
-        self.thread.start()
+        self.queryable = self.session.declare_queryable("ctm/agent/**", lambda query: self.heard.put(heard_of(query)),
+                                                        allowed_origin=zenoh.Locality.REMOTE)  # not its own requests
+        self.start()
 
-    def _replay(self) -> None:
-        while not self.stopping.is_set():
-            try:
-                key, payload, attachment = self.heard.get(timeout=0.05)
-            except queue.Empty:
-                continue
-            self.captured.append((key, payload, attachment))
-            for reply in self.session.get(key, payload=payload, attachment=attachment, timeout=10):
-                self.answers.append(reply.ok.payload.to_bytes() if reply.ok is not None
-                                    else reply.err.payload.to_bytes().decode())
+    def act(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        for reply in self.session.get(key, payload=payload, attachment=attachment, timeout=10):
+            self.answers.append(reply.ok.payload.to_bytes() if reply.ok is not None
+                                else reply.err.payload.to_bytes().decode())
 
     def ask(self, key: str, payload: bytes = b"") -> list[zenoh.Reply]:
         """The replies to one request of its own, asked again while none comes (a new session learns
@@ -69,8 +53,7 @@ class Stranger:
         return replies
 
     def close(self) -> None:
-        self.stopping.set()
-        self.thread.join(30)
+        self.stop(30)
         self.queryable.undeclare()
         self.session.close()
 

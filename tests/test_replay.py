@@ -6,10 +6,8 @@ count for nothing. No figure of any run moves; the logs count what was dropped o
 
 from __future__ import annotations
 
-import queue
 import subprocess
 import sys
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -27,46 +25,34 @@ from ctm.common.scenario import load_scenario
 from ctm.runtime.log import read_log
 from ctm.runtime.runkey import write_key
 from ctm.runtime.transport import zenoh_config
+from eavesdropper import Eavesdropper, Heard, heard_of
 from test_services import FIELDS
 
-Captured = tuple[str, bytes, bytes | None]  # key expression, payload, attachment
+Captured = Heard
 
 
-class Replayer:
+class Replayer(Eavesdropper):
     """A session on the run's network that re-sends, from a thread of its own, every message of
     `run` it hears (and each Telemetry once more on the torque key), and anything given to `send`."""
 
     def __init__(self, endpoint: str, run: str) -> None:
-        self.session = zenoh.open(zenoh_config(connect=[endpoint], env={}))
-        self.heard: queue.SimpleQueue[Captured] = queue.SimpleQueue()
-        self.captured: list[Captured] = []
+        super().__init__(endpoint)
         self.sent = 0
-        self.stopping = threading.Event()
-        self.subscriber = self.session.declare_subscriber(f"ctm/{run}/**", lambda sample: self.heard.put((
-            str(sample.key_expr), sample.payload.to_bytes(),
-            None if sample.attachment is None else sample.attachment.to_bytes())),
-            allowed_origin=zenoh.Locality.REMOTE)  # not its own replays again
-        self.thread = threading.Thread(target=self._replay, daemon=True)
-        self.thread.start()
+        self.subscriber = self.session.declare_subscriber(f"ctm/{run}/**", lambda sample: self.heard.put(
+            heard_of(sample)), allowed_origin=zenoh.Locality.REMOTE)  # not its own replays again
+        self.start()
 
-    def _replay(self) -> None:
-        while not self.stopping.is_set():
-            try:
-                key, payload, attachment = self.heard.get(timeout=0.05)
-            except queue.Empty:
-                continue
-            self.captured.append((key, payload, attachment))
-            self.send(key, payload, attachment)
-            if key.endswith("/telemetry"):
-                self.send(key.rsplit("/", 1)[0] + "/torque", payload, attachment)
+    def act(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        self.send(key, payload, attachment)
+        if key.endswith("/telemetry"):
+            self.send(key.rsplit("/", 1)[0] + "/torque", payload, attachment)
 
     def send(self, key: str, payload: bytes, attachment: bytes | None) -> None:
         self.session.put(key, payload, attachment=attachment)
         self.sent += 1
 
     def close(self) -> list[Captured]:
-        self.stopping.set()
-        self.thread.join(10)
+        self.stop(10)
         self.subscriber.undeclare()
         self.session.close()
         return self.captured

@@ -2,8 +2,8 @@
 a real router, `ctm agents` and `ctm run --on` as the operator types them, and the requests of the
 agent protocol sent by hand where they must be refused.
 
-Each agent keeps its runs' files under this module's directory (`--dir`), which also names every
-service process it starts: a service left running is found by that path.
+Each agent keeps its runs' files under the module's directory (`--dir`), where every service it starts
+writes its output: a service left running is found by the files it holds open there.
 """
 
 from __future__ import annotations
@@ -54,8 +54,8 @@ def start(argv: Sequence[str], log: Path, prefix: Sequence[str] = (), cwd: Path 
 
 def agent(name: str, endpoint: str, root: Path, prefix: Sequence[str] = (), cwd: Path | None = None,
           extra: Sequence[str] = ()) -> subprocess.Popen:
-    """`ctm agent NAME`, a client of the router at `endpoint`, its runs under root/NAME (and in its
-    command lines: `serving(root)` finds its services)."""
+    """`ctm agent NAME`, a client of the router at `endpoint`, its runs under root/NAME (where
+    `serving(root)` finds its services)."""
     return start([*CTM, "agent", "--name", name, "--label", f"role={name}", "--config", str(DEPLOY / "agent.json5"),
                   "--connect", endpoint, "--dir", str(root / name), *extra], root / f"{name}.log", prefix, cwd)
 
@@ -90,12 +90,15 @@ def wait_for_agents(endpoint: str, names: Sequence[str], prefix: Sequence[str] =
 
 
 def serving(marker: Path) -> list[str]:
-    """The `ctm serve` processes (on any host: namespaces share the process table) whose command line names `marker`."""
+    """The service processes still running whose output goes under `marker` (on any host: namespaces
+    share the process table). A service forked by a forkserver has the server's command line, not
+    its own, so it is found by what it holds open: its `<service>.stderr`, in its run's folder."""
     found = []
-    for proc in psutil.process_iter(["cmdline"]):
+    for proc in psutil.process_iter(["cmdline", "open_files"]):
         line = " ".join(proc.info["cmdline"] or ())
-        if "ctm.services.serve" in line and str(marker) in line:
-            found.append(line)
+        held = [f.path for f in proc.info["open_files"] or () if f.path.endswith(".stderr")]
+        if "ctm.services.serve" in line and any(path.startswith(f"{marker}{os.sep}") for path in held):
+            found.append(f"{proc.pid}: {' '.join(held)}")
     return found
 
 
@@ -311,6 +314,7 @@ def test_the_agents_stop_a_placed_run_whose_requester_dies(network, tmp_path: Pa
     run = start(placed_run(endpoint, tmp_path, "plant=a,controller=b,recorder=c", "duration=60"), tmp_path / "run.log")
     try:
         mcap = ticking(root, "c", old, run)
+        assert len(serving(root)) == 3  # what none_left waits for below is there to be found
         run.kill()  # no goodbye: only its token goes
         run.wait()
         assert none_left(root, 60) == []

@@ -15,7 +15,7 @@ from ctm.apps.forkserver import PRELOAD
 PACKAGE = Path(ctm.__file__).parent
 # The floors, lowest first: each may import those below it, never those above.
 FLOORS = {"ctm.common": 0, "ctm.drive": 1, "ctm.runtime": 2, "ctm.services": 3, "ctm.apps": 4, "ctm.cli": 5,
-          "ctm.entry": 6}
+          "ctm.entry": 6, "ctm.__main__": 7}
 
 
 def module_name(path: Path) -> str:

@@ -329,8 +329,11 @@ def test_a_node_that_does_not_answer_and_an_sdo_abort_are_named() -> None:
 def test_the_masters_loss_is_supervised_by_the_servos_and_a_reboot_is_named() -> None:
     """The drive stops sending (SYNC and heartbeat): the servos' heartbeat consumer quick-stops them
     (0x6007 = 3) before their SYNC watchdog faults them; a node that reboots is named by its boot-up."""
+    # The TPDOs' wait is not what this is about: widened (below the 400 ms watchdog), so that on a busy
+    # machine the boot-up, not a late TPDO, is what the rebooting node's SYNC meets.
     with Servos([*RATE], ("--sync-watchdog-ms", "400", "--reboot", "1:30")) as servos:
-        drive = Cia402Drive(load_scenario("paper-2link", [*servos.sets, *options(master_heartbeat=0.15)]))
+        drive = Cia402Drive(load_scenario("paper-2link", [*servos.sets, *options(master_heartbeat=0.15,
+                                                                                sync_timeout=0.3)]))
         try:
             drive.enable()
             with pytest.raises(RuntimeError, match="node 1 sent a boot-up message mid-run: it rebooted"):
@@ -339,7 +342,7 @@ def test_the_masters_loss_is_supervised_by_the_servos_and_a_reboot_is_named() ->
         finally:
             drive.close()
         drive = Cia402Drive(load_scenario("paper-2link", [*servos.sets, *options(master_heartbeat=0.15,
-                                                                                start_tolerance=1)]))
+                                                                                sync_timeout=0.3, start_tolerance=1)]))
         try:
             drive.enable()
             drive.heartbeat.stop()  # the master frozen: neither heartbeat nor SYNC

@@ -160,11 +160,15 @@ def test_a_replayed_message_never_reaches_the_service_and_is_counted() -> None:
             replayer.put("ctm/t-replay/torque", payload, attachment=attachment)
         replayer.put("ctm/t-replay/state", payload, attachment=attachment)
         torques.put(CODECS["torque"].encode(Torque(seq=1, t=0.001, tau=[0.5])))
-        seqs = []
-        while (item := plant.next(1.0)) is not None:
+        # The replays come from another session than Torque 1, so they may be taken after it: take
+        # what comes until all three are counted (or the wait is up), then a moment more.
+        seqs, deadline = [], time.monotonic() + 30.0
+        while plant.replayed["torque"] < 3 and time.monotonic() < deadline or seqs.count(1) == 0:
+            if (item := plant.next(0.2)) is not None:
+                seqs.append(CODECS["torque"].decode(item[1]).seq)
+            assert time.monotonic() < deadline, (seqs, plant.replayed)
+        while (item := plant.next(0.5)) is not None:
             seqs.append(CODECS["torque"].decode(item[1]).seq)
-            if seqs[-1] == 1:
-                break
         assert seqs.count(1) == 1 and plant.replayed["torque"] == 3
         assert len(seqs) == len(set(zip(seqs, range(len(seqs)))))  # every one once: the sent ones, never a replay
 

@@ -245,6 +245,7 @@ class Identification:
     training: Fit
     held_out: Fit  # of the base parameters
     held_out_full: Fit  # of the full, consistent model (what a controller runs on)
+    covariance: np.ndarray  # of the base parameters
 
 
 def check_excitation(y: np.ndarray, names: list[str], max_condition: float) -> float:
@@ -266,7 +267,7 @@ def check_excitation(y: np.ndarray, names: list[str], max_condition: float) -> f
 
 
 def weighted_fit(rows: Rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(θ, std(θ), σ per joint): ordinary least squares for each joint's residual σ_j, then least squares
+    """(θ, cov(θ), σ per joint): ordinary least squares for each joint's residual σ_j, then least squares
     with each joint's rows weighted by 1/σ_j."""
     ordinary = np.linalg.lstsq(rows.y, rows.tau, rcond=None)[0]
     sigma = np.maximum(rows.per_joint(rows.y @ ordinary - rows.tau), 1e-9)
@@ -274,8 +275,7 @@ def weighted_fit(rows: Rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     wy = rows.y * weights[:, None]
     theta = np.linalg.lstsq(wy, rows.tau * weights, rcond=None)[0]
     scale = np.sum((wy @ theta - rows.tau * weights) ** 2) / max(wy.shape[0] - wy.shape[1], 1)
-    covariance = scale * np.linalg.pinv(wy.T @ wy)
-    return theta, np.sqrt(np.maximum(np.diag(covariance), 0.0)), sigma
+    return theta, scale * np.linalg.pinv(wy.T @ wy), sigma
 
 
 # ---- physically consistent full parameters, through the pseudo-inertia J = U Uᵀ (U upper triangular)
@@ -407,8 +407,9 @@ def identify(robot: Robot, samples: Samples, period: float, holdout: float = 0.3
     training = zero_phase(training_part, period, cutoff, stride).rows(robot)
     held = zero_phase(validation, period, cutoff, stride).rows(robot)
     chosen = training.columns(base.independent)
-    theta, std, sigma = weighted_fit(chosen)
+    theta, covariance, sigma = weighted_fit(chosen)
+    std = np.sqrt(np.maximum(np.diag(covariance), 0.0))
     condition = check_excitation(chosen.y / sigma[chosen.joint][:, None], names, max_condition)
     full = consistent_parameters(base, theta, std, nominal_parameters(robot), robot.dof)
     return Identification(base, names, theta, std, condition, sigma, full, fit_of(chosen, theta),
-                          fit_of(held.columns(base.independent), theta), fit_of(held, full))
+                          fit_of(held.columns(base.independent), theta), fit_of(held, full), covariance)

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 from typing import Annotated, Optional
 
+import msgspec
 import numpy as np
 import typer
 from rich.console import Console
@@ -16,7 +17,8 @@ from rich.table import Table
 
 from ctm.common.identification import (CUTOFF, Identification, IdentificationError, Samples, identify, physically_valid,
                                        samples_of)
-from ctm.common.identified import BaseParameter, IdentifiedModel, JointFit, write_model
+from ctm.common.identified import BaseParameter, IdentifiedModel, IdentifiedPayload, JointFit, write_model
+from ctm.common.payload import QUANTITIES, Payload, identify_payload
 from ctm.common.scenario import ScenarioError
 from ctm.runtime.log import Log, LogError, read_log
 
@@ -72,18 +74,29 @@ def command(
         help="judge the fit on this log (another run of the same arm) instead of the log's last --holdout")] = None,
     holdout: Annotated[float, typer.Option(help="share of the log kept back to judge the fit")] = 0.3,
     cutoff: Annotated[float, typer.Option(help="the zero-phase low-pass cut-off [Hz]")] = CUTOFF,
+    without: Annotated[Optional[Path], typer.Option(
+        help="a log of the same arm and excitation without the tool: identify the tool (the payload LOG carries "
+             "on the last body) from the difference, and write it to --out instead of a model")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
 ) -> None:
     """Identify the arm's dynamics (base parameters by weighted least squares, friction per joint, a
     physically consistent full model) from the log's measured positions and applied torques.
+
+    With --without, the payload instead: its mass, centre of mass and inertia with standard deviations.
 
     Exits 0 with the model written, 2 for a log that cannot be identified from (no applied torques, too
     short, not exciting a parameter: the line names it)."""
     from ctm.common.setup import robot_of  # the robot model: loaded by identification, not by `ctm`
 
     started = time.perf_counter()
+    if without is not None and validate is not None:
+        fail("--validate judges an arm's model on another run; with --without the result is a payload, judged by its "
+             "standard deviations: drop one of them")
     try:
         run, samples = log_samples(log)
+        if without is not None:
+            payload_command(log, run, samples, without, out, holdout, cutoff, as_json, started)
+            return
         held = None if validate is None else log_samples(validate)
         scenario = run.trace.scenario
         robot = robot_of(scenario)
@@ -102,6 +115,87 @@ def command(
         print(json.dumps(result))
         return
     show(result, joints)
+
+
+def payload_command(log: Path, run: Log, samples: Samples, without: Path, out: Path, holdout: float, cutoff: float,
+                    as_json: bool, started: float) -> None:
+    """`ctm identify LOG --without BARE`: both identified alike, the payload from their difference."""
+    from ctm.common.setup import robot_of
+
+    try:
+        bare_run, bare_samples = log_samples(without)
+    except IdentificationError as err:
+        fail(f"--without {without}: {err}")
+    scenario, bare_scenario = run.trace.scenario, bare_run.trace.scenario
+    robot = robot_of(scenario)
+    if (why := difference_refused(run, bare_run, robot.joint_names, robot_of(bare_scenario).joint_names)):
+        fail(f"--without {without}: {why}")
+    try:
+        loaded = identify(robot, samples, scenario.period, holdout, None, cutoff)
+    except IdentificationError as err:
+        fail(f"{log}: {err}")
+    try:
+        bare = identify(robot, bare_samples, bare_scenario.period, holdout, None, cutoff)
+    except IdentificationError as err:
+        fail(f"--without {without}: {err}")
+    try:
+        payload = identify_payload(loaded, bare, robot.dof)
+    except IdentificationError as err:
+        fail(f"{log} against --without {without}: {err}")
+    found = payload_of(payload, scenario.robot, robot.joint_names[-1], f"with {run.run_id}, without {bare_run.run_id}")
+    write_model(found, out, f"identified by `ctm identify {log.name} --without {without.name}`: the payload on the "
+                            f"last body ({found.frame}'s frame)")
+    result = msgspec.to_builtins(found) | {
+        "physically_consistent": payload.physically_valid, "log": str(log), "without": str(without),
+        "payload": str(out), "seconds": time.perf_counter() - started}
+    if as_json:
+        print(json.dumps(result))
+        return
+    show_payload(result)
+
+
+def difference_refused(run: Log, bare: Log, joints: list[str], bare_joints: list[str]) -> str:
+    """Why two logs cannot give a payload by their difference, or "" if they can."""
+    scenario, other = run.trace.scenario, bare.trace.scenario
+    if run.run_id == bare.run_id:
+        return f"the same run as the log ({run.run_id}): record one run with the payload and one without"
+    if other.robot != scenario.robot:
+        return f"a run of robot {other.robot}, not {scenario.robot}"
+    if bare_joints != joints:
+        return f"a run of joints {', '.join(bare_joints)}, not {', '.join(joints)}"
+    if other.trajectory != scenario.trajectory or other.initial.q != scenario.initial.q:
+        return ("it follows another trajectory than the log (trajectory or initial.q differ): run both with the same "
+                "excitation scenario, so that what the model leaves out (filtering, friction's shape) cancels in the "
+                "difference")
+    return ""
+
+
+def payload_of(payload: Payload, robot: str, frame: str, source: str) -> IdentifiedPayload:
+    derived, std = payload.derived.tolist(), payload.derived_std.tolist()
+    return IdentifiedPayload(
+        robot=robot, frame=frame, mass=derived[0], mass_std=std[0], com=derived[1:4], com_std=std[1:4],
+        inertia=derived[4:], inertia_std=std[4:], parameters=payload.parameters.tolist(),
+        parameters_std=payload.std.tolist(), chi2=payload.chi2, source=source)
+
+
+def show_payload(result: dict) -> None:
+    console = Console()
+    table = Table(title=f"payload on the last body ({result['frame']}'s frame)")
+    for name in ("quantity", "value", "std"):
+        table.add_column(name, justify="left" if name == "quantity" else "right")
+    values = [result["mass"], *result["com"], *result["inertia"]]
+    stds = [result["mass_std"], *result["com_std"], *result["inertia_std"]]
+    units = ["kg", *["m"] * 3, *["kg·m²"] * 6]
+    for name, unit, value, std in zip(QUANTITIES, units, values, stds):
+        label = {"m": "mass", "cx": "COM x", "cy": "COM y", "cz": "COM z"}.get(name, f"{name} about the COM")
+        table.add_row(escape(f"{label} [{unit}]"), f"{value:.5f}", f"{std:.5f}")
+    console.print(table)
+    consistent = ("physically consistent" if result["physically_consistent"] else
+                  "not physically consistent as estimated (a near point mass lies on the boundary, within its "
+                  "standard deviations of it)")
+    console.print(f"the difference explained to χ²/dof {result['chi2']:.3g} (1 or below: the payload explains it); "
+                  f"{consistent}; {result['seconds']:.1f} s", highlight=False)
+    console.print(f"payload: {result['payload']}", highlight=False)
 
 
 def show(result: dict, joints: list[str]) -> None:

@@ -74,7 +74,25 @@ def model_of(table: dict, source: str) -> IdentifiedModel:
     return model
 
 
-def write_model(model: IdentifiedModel, path: Path, header: str = "") -> None:
+class IdentifiedPayload(_Spec):
+    """What a tool or gripper adds to the last body, as `ctm identify WITH --without BARE` writes it."""
+
+    robot: str
+    frame: str  # the last joint, in whose frame (its child link's) everything is given
+    mass: Finite  # [kg]
+    mass_std: NonNegative
+    com: Annotated[list[Finite], Meta(min_length=3, max_length=3)]  # [m]
+    com_std: Annotated[list[NonNegative], Meta(min_length=3, max_length=3)]
+    # (I_xx, I_xy, I_yy, I_xz, I_yz, I_zz) about the COM, axes of the frame [kg·m²]
+    inertia: Annotated[list[Finite], Meta(min_length=6, max_length=6)]
+    inertia_std: Annotated[list[NonNegative], Meta(min_length=6, max_length=6)]
+    parameters: Parameters  # the same as a model's body: (m, m·c, inertia about the frame's origin)
+    parameters_std: Annotated[list[NonNegative], Meta(min_length=10, max_length=10)]
+    chi2: NonNegative  # of the difference the payload leaves unexplained, per degree of freedom
+    source: str = ""  # the run ids: with, without
+
+
+def write_model(model: IdentifiedModel | IdentifiedPayload, path: Path, header: str = "") -> None:
     import msgspec.toml  # tomli-w: only where a model is written
 
     comment = "".join(f"# {line}\n" for line in header.splitlines())

@@ -15,12 +15,15 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from ctm.common.identification import (CUTOFF, Identification, IdentificationError, Samples, identify, physically_valid,
-                                       samples_of)
+from ctm.common.identification import (CUTOFF, Identification, IdentificationError, Samples, fit_base, identify,
+                                       physically_valid, samples_of)
 from ctm.common.identified import BaseParameter, IdentifiedModel, IdentifiedPayload, JointFit, write_model
 from ctm.common.payload import QUANTITIES, Payload, identify_payload
 from ctm.common.scenario import ScenarioError
 from ctm.runtime.log import Log, LogError, read_log
+
+
+HOLDOUT = 0.3  # share of the log kept back to judge an arm's model
 
 
 def fail(message: str) -> None:
@@ -72,11 +75,13 @@ def command(
     out: Annotated[Path, typer.Option(help="the model file to write (TOML), for control.model")],
     validate: Annotated[Optional[Path], typer.Option(
         help="judge the fit on this log (another run of the same arm) instead of the log's last --holdout")] = None,
-    holdout: Annotated[float, typer.Option(help="share of the log kept back to judge the fit")] = 0.3,
+    holdout: Annotated[Optional[float], typer.Option(
+        help="share of the log kept back to judge the fit [default: 0.3]", show_default=False)] = None,
     cutoff: Annotated[float, typer.Option(help="the zero-phase low-pass cut-off [Hz]")] = CUTOFF,
     without: Annotated[Optional[Path], typer.Option(
         help="a log of the same arm and excitation without the tool: identify the tool (the payload LOG carries "
-             "on the last body) from the difference, and write it to --out instead of a model")] = None,
+             "on the last body) from the difference of the two logs' base parameters, each fitted on the whole "
+             "log, and write it to --out instead of a model")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON object")] = False,
 ) -> None:
     """Identify the arm's dynamics (base parameters by weighted least squares, friction per joint, a
@@ -89,13 +94,15 @@ def command(
     from ctm.common.setup import robot_of  # the robot model: loaded by identification, not by `ctm`
 
     started = time.perf_counter()
-    if without is not None and validate is not None:
-        fail("--validate judges an arm's model on another run; with --without the result is a payload, judged by its "
-             "standard deviations: drop one of them")
+    if without is not None and (validate is not None or holdout is not None):
+        fail(f"{'--validate' if validate is not None else '--holdout'} judges an arm's model on data kept from its "
+             "fit; with --without the result is a payload, fitted on both whole logs and judged by its standard "
+             "deviations: drop one of them")
+    holdout = HOLDOUT if holdout is None else holdout
     try:
         run, samples = log_samples(log)
         if without is not None:
-            payload_command(log, run, samples, without, out, holdout, cutoff, as_json, started)
+            payload_command(log, run, samples, without, out, cutoff, as_json, started)
             return
         held = None if validate is None else log_samples(validate)
         scenario = run.trace.scenario
@@ -117,8 +124,8 @@ def command(
     show(result, joints)
 
 
-def payload_command(log: Path, run: Log, samples: Samples, without: Path, out: Path, holdout: float, cutoff: float,
-                    as_json: bool, started: float) -> None:
+def payload_command(log: Path, run: Log, samples: Samples, without: Path, out: Path, cutoff: float, as_json: bool,
+                    started: float) -> None:
     """`ctm identify LOG --without BARE`: both identified alike, the payload from their difference."""
     from ctm.common.setup import robot_of
 
@@ -131,11 +138,11 @@ def payload_command(log: Path, run: Log, samples: Samples, without: Path, out: P
     if (why := difference_refused(run, bare_run, robot.joint_names, robot_of(bare_scenario).joint_names)):
         fail(f"--without {without}: {why}")
     try:
-        loaded = identify(robot, samples, scenario.period, holdout, None, cutoff)
+        loaded = fit_base(robot, samples, scenario.period, cutoff)[0]
     except IdentificationError as err:
         fail(f"{log}: {err}")
     try:
-        bare = identify(robot, bare_samples, bare_scenario.period, holdout, None, cutoff)
+        bare = fit_base(robot, bare_samples, bare_scenario.period, cutoff)[0]
     except IdentificationError as err:
         fail(f"--without {without}: {err}")
     try:

@@ -245,7 +245,22 @@ class Identification:
     training: Fit
     held_out: Fit  # of the base parameters
     held_out_full: Fit  # of the full, consistent model (what a controller runs on)
-    covariance: np.ndarray  # of the base parameters
+
+
+@dataclass(frozen=True)
+class BaseFit:
+    """The base parameters by weighted least squares, with their covariance."""
+
+    base: BaseParameters
+    names: list[str]
+    theta: np.ndarray
+    covariance: np.ndarray
+    sigma: np.ndarray  # per joint: the residual's standard deviation in the ordinary fit [N·m]
+    condition: float  # of the column-normalised, weighted base regressor
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(np.maximum(np.diag(self.covariance), 0.0))
 
 
 def check_excitation(y: np.ndarray, names: list[str], max_condition: float) -> float:
@@ -396,20 +411,27 @@ def identify(robot: Robot, samples: Samples, period: float, holdout: float = 0.3
     if not 0.0 < holdout < 1.0 and validation is None:
         raise IdentificationError(f"holdout must be between 0 and 1 (the share of the log kept for judging the fit), "
                                   f"got {holdout:g}")
-    base = base_parameters(robot)
-    names = base.names(robot)
     if validation is None:
         cut = int(round(samples.t.size * (1.0 - holdout)))
         training_part = Samples(samples.t[:cut], samples.q[:cut], samples.tau[:cut])
         validation = Samples(samples.t[cut:], samples.q[cut:], samples.tau[cut:])
     else:
         training_part = samples
-    training = zero_phase(training_part, period, cutoff, stride).rows(robot)
     held = zero_phase(validation, period, cutoff, stride).rows(robot)
-    chosen = training.columns(base.independent)
-    theta, covariance, sigma = weighted_fit(chosen)
-    std = np.sqrt(np.maximum(np.diag(covariance), 0.0))
-    condition = check_excitation(chosen.y / sigma[chosen.joint][:, None], names, max_condition)
+    fitted, chosen = fit_base(robot, training_part, period, cutoff, stride, max_condition)
+    base, theta, std = fitted.base, fitted.theta, fitted.std
     full = consistent_parameters(base, theta, std, nominal_parameters(robot), robot.dof)
-    return Identification(base, names, theta, std, condition, sigma, full, fit_of(chosen, theta),
-                          fit_of(held.columns(base.independent), theta), fit_of(held, full), covariance)
+    return Identification(base, fitted.names, theta, std, fitted.condition, fitted.sigma, full, fit_of(chosen, theta),
+                          fit_of(held.columns(base.independent), theta), fit_of(held, full))
+
+
+def fit_base(robot: Robot, samples: Samples, period: float, cutoff: float = CUTOFF, stride: int = STRIDE,
+             max_condition: float = MAX_CONDITION) -> tuple[BaseFit, Rows]:
+    """The base parameters of `samples` (or an IdentificationError naming what they do not excite), and the
+    regression's rows."""
+    base = base_parameters(robot)
+    names = base.names(robot)
+    chosen = zero_phase(samples, period, cutoff, stride).rows(robot).columns(base.independent)
+    theta, covariance, sigma = weighted_fit(chosen)
+    condition = check_excitation(chosen.y / sigma[chosen.joint][:, None], names, max_condition)
+    return BaseFit(base, names, theta, covariance, sigma, condition), chosen

@@ -26,17 +26,17 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg
 
-from ctm.common.identification import BODY, Identification, IdentificationError, physically_valid
+from ctm.common.identification import BODY, BaseFit, IdentificationError, physically_valid
 
 MIN_SIGNIFICANCE = 3.0  # the mass must exceed this many standard deviations to be a payload
 QUANTITIES = ("m", "cx", "cy", "cz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")  # mass, COM, inertia about the COM
 
 
-def payload_map(identification: Identification, dof: int) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, K_L): the rigid-body base parameters among `identification`'s, and the map from the last
-    body's ten standard parameters to them."""
-    rows = np.flatnonzero(identification.base.independent < BODY * dof)
-    k = identification.base.projection()
+def payload_map(fit: BaseFit, dof: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, K_L): the rigid-body base parameters among `fit`'s, and the map from the last body's ten
+    standard parameters to them."""
+    rows = np.flatnonzero(fit.base.independent < BODY * dof)
+    k = fit.base.projection()
     return rows, k[np.ix_(rows, np.arange(BODY * (dof - 1), BODY * dof))]
 
 
@@ -74,7 +74,7 @@ class Payload:
         return physically_valid(self.parameters)
 
 
-def identify_payload(loaded: Identification, bare: Identification, dof: int) -> Payload:
+def identify_payload(loaded: BaseFit, bare: BaseFit, dof: int) -> Payload:
     """The payload that makes `loaded` (a run with it) differ from `bare` (the same arm without it), or an
     IdentificationError saying why the two do not give one."""
     if not np.array_equal(loaded.base.independent, bare.base.independent):

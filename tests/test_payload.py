@@ -57,13 +57,16 @@ def synthetic(robot, payload_mass: float, duration: float = RECORDED) -> Samples
     return Samples(t, np.round(q / step) * step, tau)
 
 
-def test_the_difference_of_two_identifications_gives_the_payload_and_nothing_for_none(robot):
+def test_the_difference_of_two_identifications_gives_the_payload_nothing_for_none_and_sees_a_swap(robot):
     period = load_scenario(EXCITE).period
     bare = fit_base(robot, synthetic(robot, 0.0), period)[0]
-    found = identify_payload(fit_base(robot, synthetic(robot, MASS), period)[0], bare, robot.dof)
+    loaded = fit_base(robot, synthetic(robot, MASS), period)[0]
+    found = identify_payload(loaded, bare, robot.dof)
     assert abs(found.derived[0] - MASS) < 0.01 * MASS and 0.0 < found.derived_std[0] < 0.01 * MASS
     assert np.allclose(found.derived[1:4], [0.0, 0.0, 0.05], atol=0.002)
     assert found.chi2 < 1.0  # a payload on the last body explains the whole difference
+    with pytest.raises(IdentificationError, match="are the two logs swapped"):
+        identify_payload(bare, loaded, robot.dof)
     twin = fit_base(robot, synthetic(robot, 0.0, RECORDED + 1.0), period)[0]  # the bare arm again, over more
     with pytest.raises(IdentificationError, match="differ by no payload the data can see"):
         identify_payload(twin, bare, robot.dof)

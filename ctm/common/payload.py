@@ -93,6 +93,9 @@ def identify_payload(loaded: BaseFit, bare: BaseFit, dof: int) -> Payload:
     residual = a @ parameters - b
     chi2 = float(residual @ residual / max(rows.size - BODY, 1))
     mass, mass_std = parameters[0], float(np.sqrt(information_inverse[0, 0]))
+    if mass < -MIN_SIGNIFICANCE * mass_std:
+        raise IdentificationError(f"the run without the payload is the heavier by {-mass:.4g} ± {mass_std:.2g} kg: "
+                                  "are the two logs swapped?")
     if not mass > MIN_SIGNIFICANCE * mass_std:
         raise IdentificationError(
             f"the two runs differ by no payload the data can see: its mass comes out {mass:.4g} ± {mass_std:.2g} kg, "

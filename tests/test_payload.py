@@ -14,9 +14,9 @@ from typer.testing import CliRunner
 from ctm.apps.identify import show_payload
 from ctm.apps.pool import record_inproc
 from ctm.cli import app
-from ctm.common.identification import BODY, IdentificationError, Samples, base_parameters, fit_base
+from ctm.common.identification import BODY, BaseFit, IdentificationError, Samples, base_parameters, fit_base
 from ctm.common.identified import IdentifiedPayload
-from ctm.common.payload import identify_payload
+from ctm.common.payload import identify_payload, undetermined
 from ctm.common.scenario import load_scenario
 from ctm.common.setup import physics_of, reference_of, robot_of
 
@@ -41,6 +41,18 @@ def test_the_payload_is_identifiable_from_a_difference_though_the_last_mass_is_n
     mass, rest = k_last[:, 0], k_last[:, 1:]
     unexplained = mass - rest @ np.linalg.lstsq(rest, mass, rcond=None)[0]
     assert np.linalg.norm(unexplained) > 0.9 * np.linalg.norm(mass)  # and the mass apart from the other nine
+    assert undetermined(k_last) == []
+
+
+def test_a_planar_arm_cannot_give_a_payload_and_the_refusal_names_what_stays_open():
+    two_link = robot_of(load_scenario("paper-2link"))
+    k_last = base_parameters(two_link).projection()[:, BODY * (two_link.dof - 1): BODY * two_link.dof]
+    assert undetermined(k_last) == ["my", "Ixx", "Ixy", "Ixz", "Iyz", "Izz"]
+    base = base_parameters(two_link)
+    fit = BaseFit(base, base.names(two_link), np.zeros(base.independent.size), np.eye(base.independent.size),
+                  np.ones(two_link.dof), 1.0)
+    with pytest.raises(IdentificationError, match="cannot determine the payload's my, Ixx, Ixy, Ixz, Iyz, Izz"):
+        identify_payload(fit, fit, two_link.dof)
 
 
 def synthetic(robot, payload_mass: float, duration: float = RECORDED) -> Samples:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg
 
-from ctm.common.identification import BODY, BaseFit, IdentificationError, physically_valid
+from ctm.common.identification import BODY, PARAMETERS, BaseFit, IdentificationError, physically_valid
 
 MIN_SIGNIFICANCE = 3.0  # the mass must exceed this many standard deviations to be a payload
 QUANTITIES = ("m", "cx", "cy", "cz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")  # mass, COM, inertia about the COM
@@ -38,6 +38,14 @@ def payload_map(fit: BaseFit, dof: int) -> tuple[np.ndarray, np.ndarray]:
     rows = np.flatnonzero(fit.base.independent < BODY * dof)
     k = fit.base.projection()
     return rows, k[np.ix_(rows, np.arange(BODY * (dof - 1), BODY * dof))]
+
+
+def undetermined(k_last: np.ndarray) -> list[str]:
+    """The payload parameters that a difference of base parameters leaves open: those with a share in K_L's
+    null space."""
+    _, singular, vt = np.linalg.svd(k_last)
+    null = vt[int(np.sum(singular > 1e-9 * singular[0])):]
+    return [name for name, share in zip(PARAMETERS, np.linalg.norm(null, axis=0)) if share > 1e-6]
 
 
 def about_com(p: np.ndarray) -> np.ndarray:
@@ -85,10 +93,10 @@ def identify_payload(loaded: BaseFit, bare: BaseFit, dof: int) -> Payload:
     whitened = linalg.cholesky(covariance, lower=True)
     a = linalg.solve_triangular(whitened, k_last, lower=True)
     b = linalg.solve_triangular(whitened, difference, lower=True)
-    parameters, _, rank, _ = np.linalg.lstsq(a, b, rcond=None)
-    if rank < BODY:
-        raise IdentificationError(f"the difference of the two runs determines only {rank} of the payload's {BODY} "
-                                  "parameters: the arm's joints do not move its last body in every direction")
+    if unseen := undetermined(k_last):
+        raise IdentificationError(f"the difference of two runs of this arm cannot determine the payload's "
+                                  f"{', '.join(unseen)}: its joints do not move the last body in every direction")
+    parameters = np.linalg.lstsq(a, b, rcond=None)[0]
     information_inverse = linalg.inv(a.T @ a)
     residual = a @ parameters - b
     chi2 = float(residual @ residual / max(rows.size - BODY, 1))

@@ -55,14 +55,21 @@ def test_a_planar_arm_cannot_give_a_payload_and_the_refusal_names_what_stays_ope
         identify_payload(fit, fit, two_link.dof)
 
 
-def synthetic(robot, payload_mass: float, duration: float = RECORDED) -> Samples:
-    """What a log of paper-panda6's plant (payload `payload_mass`) tracking the excitation exactly would hold:
-    the encoder's quantised q, the true model's torque with the plant's friction."""
-    scenario = load_scenario(EXCITE, [f"mismatch.payload_mass={payload_mass}"])
-    truth = physics_of(scenario, robot, "pinocchio").robot
+# A tool with an inertia of its own and its COM off every axis: 0.8 kg, a box of 8 × 6 × 12 cm
+TOOL = pin.Inertia(0.8, np.array([0.03, -0.02, 0.08]), pin.Inertia.FromBox(0.8, 0.08, 0.06, 0.12).inertia)
+
+
+def synthetic(robot, tool: pin.Inertia | None, duration: float = RECORDED) -> Samples:
+    """What a log of paper-panda6's plant (without its payload, with `tool` on the last body) tracking the
+    excitation exactly would hold: the encoder's quantised q, the true model's torque with the plant's friction."""
+    scenario = load_scenario(EXCITE, ["mismatch.payload_mass=0"])
+    model = physics_of(scenario, robot, "pinocchio").robot.model
+    if tool is not None:
+        model.inertias[model.njoints - 1] = model.inertias[model.njoints - 1] + tool
+    data = model.createData()
     t = np.arange(0.0, duration, scenario.period)
     q, dq, ddq = reference_of(scenario, robot).table(t)
-    tau = np.array([pin.rnea(truth.model, truth.data, q[i], dq[i], ddq[i]) for i in range(t.size)])
+    tau = np.array([pin.rnea(model, data, q[i], dq[i], ddq[i]) for i in range(t.size)])
     friction = scenario.mismatch
     tau += np.asarray(friction.viscous) * dq + np.asarray(friction.coulomb) * np.sign(dq)
     step = scenario.sensors.encoder_resolution
@@ -71,15 +78,16 @@ def synthetic(robot, payload_mass: float, duration: float = RECORDED) -> Samples
 
 def test_the_difference_of_two_identifications_gives_the_payload_nothing_for_none_and_sees_a_swap(robot):
     period = load_scenario(EXCITE).period
-    bare = fit_base(robot, synthetic(robot, 0.0), period)[0]
-    loaded = fit_base(robot, synthetic(robot, MASS), period)[0]
+    bare = fit_base(robot, synthetic(robot, None), period)[0]
+    loaded = fit_base(robot, synthetic(robot, TOOL), period)[0]
     found = identify_payload(loaded, bare, robot.dof)
-    assert abs(found.derived[0] - MASS) < 0.01 * MASS and 0.0 < found.derived_std[0] < 0.01 * MASS
-    assert np.allclose(found.derived[1:4], [0.0, 0.0, 0.05], atol=0.002)
+    assert abs(found.derived[0] - TOOL.mass) < 0.01 * TOOL.mass and 0.0 < found.derived_std[0] < 0.01 * TOOL.mass
+    assert np.allclose(found.derived[1:4], TOOL.lever, atol=0.002)  # the COM, off every axis
+    assert np.all(np.abs(found.derived[1:4] - TOOL.lever) < 5 * found.derived_std[1:4])
     assert found.chi2 < 1.0  # a payload on the last body explains the whole difference
     with pytest.raises(IdentificationError, match="are the two logs swapped"):
         identify_payload(bare, loaded, robot.dof)
-    twin = fit_base(robot, synthetic(robot, 0.0, RECORDED + 1.0), period)[0]  # the bare arm again, over more
+    twin = fit_base(robot, synthetic(robot, None, RECORDED + 1.0), period)[0]  # the bare arm again, over more
     with pytest.raises(IdentificationError, match="differ by no payload the data can see"):
         identify_payload(twin, bare, robot.dof)
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Callable, NoReturn, Optional, TypeVar
 
 import msgspec
 import numpy as np
@@ -23,10 +23,11 @@ from ctm.common.scenario import ScenarioError
 from ctm.runtime.log import Log, LogError, read_log
 
 
+T = TypeVar("T")
 HOLDOUT = 0.3  # share of the log kept back to judge an arm's model
 
 
-def fail(message: str) -> None:
+def fail(message: str) -> NoReturn:
     Console(stderr=True, soft_wrap=True).print(f"[red]error:[/red] {message}", highlight=False)
     raise typer.Exit(2)
 
@@ -72,7 +73,8 @@ def summary(identification: Identification, joints: list[str], nominal_masses: n
 
 def command(
     log: Annotated[Path, typer.Argument(help="MCAP log of a run (an excitation run: `ctm excite`)", show_default=False)],
-    out: Annotated[Path, typer.Option(help="the model file to write (TOML), for control.model")],
+    out: Annotated[Path, typer.Option(help="the model file to write (TOML), for control.model; with --without, the "
+                                          "payload's")],
     validate: Annotated[Optional[Path], typer.Option(
         help="judge the fit on this log (another run of the same arm) instead of the log's last --holdout")] = None,
     holdout: Annotated[Optional[float], typer.Option(
@@ -129,26 +131,14 @@ def payload_command(log: Path, run: Log, samples: Samples, without: Path, out: P
     """`ctm identify LOG --without BARE`: both identified alike, the payload from their difference."""
     from ctm.common.setup import robot_of
 
-    try:
-        bare_run, bare_samples = log_samples(without)
-    except IdentificationError as err:
-        fail(f"--without {without}: {err}")
+    bare_run, bare_samples = named(f"--without {without}", lambda: log_samples(without))
     scenario, bare_scenario = run.trace.scenario, bare_run.trace.scenario
     robot = robot_of(scenario)
     if (why := difference_refused(run, bare_run, robot.joint_names, robot_of(bare_scenario).joint_names)):
         fail(f"--without {without}: {why}")
-    try:
-        loaded = fit_base(robot, samples, scenario.period, cutoff)[0]
-    except IdentificationError as err:
-        fail(f"{log}: {err}")
-    try:
-        bare = fit_base(robot, bare_samples, bare_scenario.period, cutoff)[0]
-    except IdentificationError as err:
-        fail(f"--without {without}: {err}")
-    try:
-        payload = identify_payload(loaded, bare, robot.dof)
-    except IdentificationError as err:
-        fail(f"{log} against --without {without}: {err}")
+    loaded = named(str(log), lambda: fit_base(robot, samples, scenario.period, cutoff)[0])
+    bare = named(f"--without {without}", lambda: fit_base(robot, bare_samples, bare_scenario.period, cutoff)[0])
+    payload = named(f"{log} against --without {without}", lambda: identify_payload(loaded, bare, robot.dof))
     found = payload_of(payload, scenario.robot, robot.joint_names[-1], f"with {run.run_id}, without {bare_run.run_id}")
     write_model(found, out, f"identified by `ctm identify {log.name} --without {without.name}`: the payload on the "
                             f"last body ({found.frame}'s frame)")
@@ -159,6 +149,14 @@ def payload_command(log: Path, run: Log, samples: Samples, without: Path, out: P
         print(json.dumps(result))
         return
     show_payload(result)
+
+
+def named(source: str, step: Callable[[], T]) -> T:
+    """What `step` gives, or one line naming `source` and why it cannot be identified from, and exit 2."""
+    try:
+        return step()
+    except IdentificationError as err:
+        fail(f"{source}: {err}")
 
 
 def difference_refused(run: Log, bare: Log, joints: list[str], bare_joints: list[str]) -> str:

@@ -146,3 +146,11 @@ def test_without_beside_validate_or_holdout_and_a_missing_log_are_refused_in_one
         assert result.exit_code == 2 and message in result.output, result.output
         assert len(result.output.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_fits_without_any_residual_are_refused_not_divided_by(robot):
+    base = base_parameters(robot)
+    exact = BaseFit(base, base.names(robot), np.zeros(base.independent.size),
+                    np.zeros((base.independent.size,) * 2), np.ones(robot.dof), 1.0)
+    with pytest.raises(IdentificationError, match="covariance is singular"):
+        identify_payload(exact, exact, robot.dof)

@@ -90,7 +90,11 @@ def identify_payload(loaded: BaseFit, bare: BaseFit, dof: int) -> Payload:
     rows, k_last = payload_map(loaded, dof)
     difference = (loaded.theta - bare.theta)[rows]
     covariance = (loaded.covariance + bare.covariance)[np.ix_(rows, rows)]
-    whitened = linalg.cholesky(covariance, lower=True)
+    try:
+        whitened = linalg.cholesky(covariance, lower=True)
+    except linalg.LinAlgError:
+        raise IdentificationError("the two fits' covariance is singular (torques without any noise leave no residual "
+                                  "to weigh their difference by)") from None
     a = linalg.solve_triangular(whitened, k_last, lower=True)
     b = linalg.solve_triangular(whitened, difference, lower=True)
     if unseen := undetermined(k_last):

@@ -14,7 +14,8 @@ from typer.testing import CliRunner
 from ctm.apps.identify import show_payload
 from ctm.apps.pool import record_inproc
 from ctm.cli import app
-from ctm.common.identification import BODY, BaseFit, IdentificationError, Samples, base_parameters, fit_base
+from ctm.common.identification import (BODY, BaseFit, IdentificationError, Samples, base_parameters, fit_base,
+                                       samples_of)
 from ctm.common.identified import IdentifiedPayload
 from ctm.common.payload import identify_payload, undetermined
 from ctm.common.scenario import load_scenario
@@ -122,6 +123,21 @@ def test_ctm_identify_without_finds_the_payload_of_a_recorded_run(logs, tmp_path
     show_payload(found)  # what the command prints without --json
     shown = capsys.readouterr().out
     assert "mass [kg]" in shown and f"{found['mass']:.5f}" in shown and "χ²/dof" in shown
+
+
+def test_the_payload_on_mujocos_plant_from_two_runs_in_process(robot):
+    """MuJoCo's own integration and friction model: its runs' traces straight into the fits (the log's path is
+    the Pinocchio test's)."""
+    from ctm.apps.inproc import run_inproc
+
+    fits = []
+    for mass in (MASS, 0.0):
+        scenario = load_scenario(EXCITE, [f"duration={RECORDED}", "plant.drive=mujoco", f"mismatch.payload_mass={mass}"])
+        trace = run_inproc(scenario)
+        fits.append(fit_base(robot, samples_of(trace.t, trace.q_measured, trace.applied), scenario.period)[0])
+    found = identify_payload(*fits, robot.dof)
+    assert abs(found.derived[0] - MASS) < 0.1 * MASS and 0.0 < found.derived_std[0] < 0.02 * MASS
+    assert abs(found.derived[3] - 0.05) < 0.005
 
 
 @pytest.mark.parametrize("loaded, other, message", [

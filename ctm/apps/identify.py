@@ -78,7 +78,7 @@ def command(
     validate: Annotated[Optional[Path], typer.Option(
         help="judge the fit on this log (another run of the same arm) instead of the log's last --holdout")] = None,
     holdout: Annotated[Optional[float], typer.Option(
-        help="share of the log kept back to judge the fit [default: 0.3]", show_default=False)] = None,
+        help=f"share of the log kept back to judge the fit ({HOLDOUT:g} unless given)", show_default=False)] = None,
     cutoff: Annotated[float, typer.Option(help="the zero-phase low-pass cut-off [Hz]")] = CUTOFF,
     without: Annotated[Optional[Path], typer.Option(
         help="a log of the same arm and excitation without the tool: identify the tool (the payload LOG carries "
@@ -92,7 +92,7 @@ def command(
     With --without, the payload instead: its mass, centre of mass and inertia with standard deviations.
 
     Exits 0 with the model written, 2 for a log that cannot be identified from (no applied torques, too
-    short, not exciting a parameter: the line names it)."""
+    short, not exciting a parameter: the line names it), or two that cannot give a payload."""
     from ctm.common.setup import robot_of  # the robot model: loaded by identification, not by `ctm`
 
     started = time.perf_counter()

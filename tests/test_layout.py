@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import functools
 import importlib
 import importlib.metadata
 from pathlib import Path
@@ -34,6 +35,7 @@ def run_as_main(node: ast.AST) -> bool:
             and node.test.left.id == "__name__")
 
 
+@functools.cache
 def imports() -> dict[str, set[str]]:
     """Every ctm module → the ctm modules it imports, at its top or inside a function (not in its
     `__main__` block)."""
@@ -52,8 +54,9 @@ def imports() -> dict[str, set[str]]:
     return graph
 
 
-def all_modules() -> set[str]:
-    return {module_name(path) for path in PACKAGE.rglob("*.py")}
+@functools.cache  # read once: the graph asks it of every name imported
+def all_modules() -> frozenset[str]:
+    return frozenset(module_name(path) for path in PACKAGE.rglob("*.py"))
 
 
 def test_ctm_is_the_only_name_the_distribution_installs() -> None:

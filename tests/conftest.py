@@ -1,5 +1,12 @@
-import numpy as np
-import pytest
+import os
+
+# One BLAS thread, for the tests and the processes they start (set before numpy loads OpenBLAS): the
+# matrices here are small, and on two busy cores OpenBLAS's threads wait for each other. A least
+# squares fit of identification's size takes 0.6 s so against 0.07 s on one thread under load.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 
 @pytest.fixture

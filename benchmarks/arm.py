@@ -22,11 +22,9 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-
-from ctm.apps.launch import Services, commands, free_port  # noqa: E402
-from ctm.common.scenario import load_scenario, to_json  # noqa: E402
-from ctm.runtime.runkey import write_key  # noqa: E402
+from ctm.apps.launch import Services, commands, free_port
+from ctm.common.scenario import load_scenario, to_json
+from ctm.runtime.runkey import write_key
 
 RUN = "arm-bench"
 

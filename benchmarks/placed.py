@@ -1,7 +1,7 @@
 """A realtime run placed by `ctm run --on` next to the same services started by hand, over the same hosts.
 
-The hosts are network namespaces (those of tests/test_agent_hosts.py: a router host "hub", a drive
-host, a controller host and the operator's "desk", an agent on each); in alternating rounds, the
+The hosts are network namespaces (ctm.apps.hosts, as tests/test_agent_hosts.py makes them: a router
+host "hub", a drive host, a controller host and the operator's "desk", an agent on each); in alternating rounds, the
 run placed from the operator's host (plant on the drive host, controller on the controller host,
 recorder on the hub), then `ctm serve` started by hand on the same hosts with the same configs and
 router. Reports each round's deadline misses, round trip and wall time. Needs root and iproute2.
@@ -20,17 +20,16 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the hosts are the tests'
+from ctm.common.metrics import evaluate
+from ctm.common.result import RunResult
+from ctm.common.scenario import load_scenario, to_json
+from ctm.apps.hosts import Star, agents_on_hosts, placed_run
+from ctm.runtime.log import read_log
+from ctm.runtime.runkey import write_fleet_key, write_key
 
-from ctm.common.metrics import evaluate  # noqa: E402
-from ctm.common.result import RunResult  # noqa: E402
-from ctm.common.scenario import load_scenario, to_json  # noqa: E402
-from ctm.runtime.log import read_log  # noqa: E402
-from ctm.runtime.runkey import write_fleet_key, write_key  # noqa: E402
-from test_agent import DEPLOY, placed_run  # noqa: E402
-from test_agent_hosts import Star, agents_on_hosts  # noqa: E402
-
+DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 PLACEMENT = {"plant": "drive", "controller": "ctl", "recorder": "hub"}
+LEAVES = {"drive": [], "ctl": [], "desk": []}  # the hub, the router's host, has an agent too
 
 
 def placed(net: Star, root: Path, scenario: str, sets: list[str]) -> dict:
@@ -69,7 +68,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as scratch:
         os.environ["CTM_FLEET_KEY"] = str(Path(scratch) / "fleet.key")  # the agents' and the operator's
         write_fleet_key(Path(scratch) / "fleet.key")
-        with agents_on_hosts(Path(scratch)) as net:
+        with agents_on_hosts(Path(scratch), DEPLOY, LEAVES) as net:
             rounds(net, Path(scratch), args)
 
 

@@ -34,6 +34,7 @@ from ctm.common.messages import SCHEMA_HASH
 from ctm.common.metrics import evaluate
 from ctm.common.result import as_dict
 from ctm.common.scenario import ScenarioError, load_scenario, to_json
+from ctm.apps.hosts import CTM, listed, placed_run, start, terminate, wait_for_agents  # noqa: F401
 from ctm.apps.inproc import run_inproc
 from ctm.apps.launch import free_port
 from ctm.apps.placement import Fleet
@@ -42,14 +43,7 @@ from ctm.runtime.runkey import write_fleet_key
 from ctm.runtime.transport import zenoh_config
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
-CTM = [sys.executable, "-m", "ctm.cli"]
 AGENTS = ("a", "b", "c")
-
-
-def start(argv: Sequence[str], log: Path, prefix: Sequence[str] = (), cwd: Path | None = None) -> subprocess.Popen:
-    with open(log, "ab") as out:
-        return subprocess.Popen([*prefix, *argv], stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                cwd=cwd)
 
 
 def agent(name: str, endpoint: str, root: Path, prefix: Sequence[str] = (), cwd: Path | None = None,
@@ -58,35 +52,6 @@ def agent(name: str, endpoint: str, root: Path, prefix: Sequence[str] = (), cwd:
     `serving(root)` finds its services)."""
     return start([*CTM, "agent", "--name", name, "--label", f"role={name}", "--config", str(DEPLOY / "agent.json5"),
                   "--connect", endpoint, "--dir", str(root / name), *extra], root / f"{name}.log", prefix, cwd)
-
-
-def terminate(procs: Sequence[subprocess.Popen]) -> None:
-    for proc in procs:
-        if proc.poll() is None:
-            proc.terminate()
-    for proc in procs:
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
-def listed(endpoint: str, prefix: Sequence[str] = (), config: Path | None = None) -> list[dict]:
-    """`ctm agents --json`, as the operator types it."""
-    out = subprocess.run([*prefix, *CTM, "agents", "--connect", endpoint, *(["--config", str(config)] if config else []),
-                          "--json"], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    return json.loads(out.stdout)
-
-
-def wait_for_agents(endpoint: str, names: Sequence[str], prefix: Sequence[str] = (), config: Path | None = None,
-                    timeout: float = 120) -> None:
-    """Once every agent in `names` is listed (each imports the stack first: seconds on a busy machine)."""
-    deadline = time.monotonic() + timeout
-    while not set(names) <= {entry["name"] for entry in listed(endpoint, prefix, config)}:
-        assert time.monotonic() < deadline, f"agents {names} not all up"
-        time.sleep(1)
 
 
 def serving(marker: Path) -> list[str]:
@@ -123,12 +88,6 @@ def ticking(root: Path, agent_name: str, old: set[Path], run: subprocess.Popen, 
         assert time.monotonic() < deadline and run.poll() is None, "the placed run never got going"
         time.sleep(0.1)
     return found[0]
-
-
-def placed_run(endpoint: str, out: Path, on: str, *sets: str, prefix: Sequence[str] = (),
-               config: Path | None = None) -> list[str]:
-    return [*prefix, *CTM, "run", "--on", on, "--connect", endpoint, "--out", str(out), "--json",
-            *(["--config", str(config)] if config else []), *(arg for s in sets for arg in ("--set", s))]
 
 
 def assert_metrics_equal(placed: dict, reference: dict) -> None:

@@ -9,90 +9,31 @@ back over Zenoh into an --out no agent was told of).
 from __future__ import annotations
 
 import json
-import secrets
 import signal
 import subprocess
 import sys
 import time
-from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass
+from contextlib import ExitStack
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Iterator
 
 import pytest
 
 from loaded import LOADED, RATE_HZ
 from ctm.runtime.log import read_log
-from test_agent import (CTM, DEPLOY, fleet_key, listed, logs, none_left, placed_run, serving, start,  # noqa: F401
-                        terminate, ticking, wait_for_agents)
-from test_hosts import Host, ip, pytestmark as needs_root
+from ctm.apps.hosts import CTM, PORT, Star, agents_on_hosts, listed, placed_run, star, start, terminate, wait_for_agents
+from test_agent import DEPLOY, fleet_key, logs, none_left, serving, ticking  # noqa: F401
+from test_hosts import pytestmark as needs_root
 from test_secure import SECURE, deployment
 
 pytestmark = [*needs_root, pytest.mark.usefixtures("fleet_key")]  # root and iproute2, or skip; the agents' fleet key
 LEAVES = {"drive": ["--label", "drive=true"], "ctl": [], "desk": []}  # the hub (router host) has an agent too
-PORT = 7447
-
-
-@dataclass(frozen=True)
-class Star:
-    """The router host and the hosts linked to it: `router_at[name]` is the router's address as host `name` reaches it."""
-
-    hub: Host
-    hosts: dict[str, Host]
-    router_at: dict[str, str]
-
-    def prefix(self, name: str) -> list[str]:
-        return ["ip", "netns", "exec", (self.hub if name == "hub" else self.hosts[name]).netns]
-
-    def endpoint(self, name: str, protocol: str = "tcp") -> str:
-        return f"{protocol}/{self.router_at[name]}:{PORT}"
-
-
-@contextmanager
-def star(names: Sequence[str]) -> Iterator[Star]:
-    tag = secrets.token_hex(3)
-    net = int(tag[:2], 16)  # a /24 of our own, per test, inside namespaces nobody else sees
-    hub = Host(f"ctm-{tag}-hub", "lo", "127.0.0.1")
-    hosts = {name: Host(f"ctm-{tag}-{name}", f"ctm{tag}{i}", f"10.214.{net}.{4 * i + 2}") for i, name in enumerate(names)}
-    router_at = {"hub": "127.0.0.1", **{name: f"10.214.{net}.{4 * i + 1}" for i, name in enumerate(names)}}
-    try:
-        for host in (hub, *hosts.values()):
-            ip("netns", "add", host.netns)
-            ip("-n", host.netns, "link", "set", "lo", "up")
-        for i, (name, host) in enumerate(hosts.items()):
-            ip("link", "add", f"ctm{tag}h{i}", "netns", hub.netns, "type", "veth", "peer", "name", host.device,
-               "netns", host.netns)
-            for netns, device, address in ((hub.netns, f"ctm{tag}h{i}", router_at[name]),
-                                           (host.netns, host.device, host.address)):
-                ip("-n", netns, "addr", "add", f"{address}/30", "dev", device)
-                ip("-n", netns, "link", "set", device, "up")
-        yield Star(hub, hosts, router_at)
-    finally:
-        for host in (hub, *hosts.values()):
-            subprocess.run(["ip", "netns", "del", host.netns], capture_output=True)
-
-
-@contextmanager
-def agents_on_hosts(root: Path) -> Iterator[Star]:
-    """The router and an agent on the router host ("hub"), on the drive host ("drive", labelled
-    drive=true), on the controller host ("ctl") and on the operator's ("desk"), once listed; their
-    logs and runs under `root`."""
-    with star(list(LEAVES)) as net, ExitStack() as stack:
-        router = start([*net.prefix("hub"), sys.executable, str(DEPLOY / "router.py"), "--listen",
-                        f"tcp/0.0.0.0:{PORT}"], root / "router.log")
-        agents = [start([*net.prefix(name), *CTM, "agent", "--name", name, *extra, "--config",
-                         str(DEPLOY / "agent.json5"), "--connect", net.endpoint(name), "--dir", str(root / name)],
-                        root / f"{name}.log") for name, extra in {"hub": [], **LEAVES}.items()]
-        stack.callback(terminate, [router])
-        stack.callback(terminate, agents)
-        wait_for_agents(net.endpoint("desk"), ["hub", *LEAVES], net.prefix("desk"))
-        yield net
 
 
 @pytest.fixture(scope="module")
 def hosts(tmp_path_factory, fleet_key: bytes) -> Iterator[tuple[Star, Path]]:
     root = tmp_path_factory.mktemp("hosts")
-    with agents_on_hosts(root) as net:
+    with agents_on_hosts(root, DEPLOY, LEAVES) as net:
         yield net, root
     assert not serving(root)
 

@@ -28,10 +28,10 @@ from typer.testing import CliRunner
 
 from ctm.common.scenario import load_scenario
 from ctm.cli import app
+from ctm.apps.hosts import Host, ip
 from ctm.apps.cluster import Share, VersionMismatch, identity, run_on_worker
 from ctm.apps.launch import free_port
 from test_campaign import complete, read_csv, write
-from test_hosts import Host, ip
 
 FOUR = """
 base = "paper-2link"

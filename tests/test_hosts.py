@@ -13,7 +13,6 @@ import shutil
 import subprocess
 import sys
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
@@ -21,6 +20,7 @@ import numpy as np
 import pytest
 
 from ctm.common.scenario import load_scenario, to_json
+from ctm.apps.hosts import Host, ip
 from ctm.apps.inproc import run_inproc
 from ctm.runtime.log import read_log
 from test_services import write_key_file
@@ -29,20 +29,6 @@ DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 pytestmark = [pytest.mark.root, pytest.mark.processes,
               pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
                                  reason="network namespaces need root and iproute2")]
-
-
-@dataclass(frozen=True)
-class Host:
-    netns: str
-    device: str
-    address: str
-
-    def run(self, *argv: str, **options) -> subprocess.Popen:
-        return subprocess.Popen(["ip", "netns", "exec", self.netns, *argv], **options)
-
-
-def ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True)
 
 
 @contextmanager

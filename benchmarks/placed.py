@@ -20,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import msgspec
+
 from ctm.common.metrics import evaluate
 from ctm.common.result import RunResult
 from ctm.common.scenario import load_scenario, to_json
@@ -32,14 +34,16 @@ PLACEMENT = {"plant": "drive", "controller": "ctl", "recorder": "hub"}
 LEAVES = {"drive": [], "ctl": [], "desk": []}  # the hub, the router's host, has an agent too
 
 
-def placed(net: Star, root: Path, scenario: str, sets: list[str]) -> dict:
+def placed(net: Star, root: Path, scenario: str, sets: list[str]) -> RunResult:
     on = ",".join(f"{service}={host}" for service, host in PLACEMENT.items())
     out = subprocess.run([*placed_run(net.endpoint("desk"), root / "placed", on, *sets, prefix=net.prefix("desk")),
                           scenario], capture_output=True, text=True, timeout=600)
-    return json.loads(out.stdout)
+    if not out.stdout:
+        raise SystemExit(f"the placed run printed nothing (exit {out.returncode}): {out.stderr.strip()}")
+    return msgspec.convert(json.loads(out.stdout), RunResult)  # its outcome, mcap and placement besides
 
 
-def by_hand(net: Star, root: Path, spec: Path, run: str) -> dict:
+def by_hand(net: Star, root: Path, spec: Path, run: str) -> RunResult:
     key, mcap = root / f"{run}.key", root / f"{run}.mcap"
     write_key(key, run)
     shared = [str(spec), "--run", run, "--peer-timeout", "60", "--key-file", str(key), "--config",

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import re
 import os
-import secrets
 import shutil
 import signal
 import subprocess
@@ -28,7 +27,7 @@ from typer.testing import CliRunner
 
 from ctm.common.scenario import load_scenario
 from ctm.cli import app
-from ctm.apps.hosts import Host, ip
+from ctm.apps.hosts import star
 from ctm.apps.cluster import Share, VersionMismatch, identity, run_on_worker
 from ctm.apps.launch import free_port
 from test_campaign import complete, read_csv, write
@@ -244,32 +243,6 @@ def test_a_scheduler_without_workers_for_zenoh_runs_is_refused(tmp_path: Path) -
     assert "has no worker that offers the resource 'zenoh'" in result.stderr
 
 
-@contextmanager
-def star(workers: int) -> Iterator[tuple[Host, list[tuple[Host, str]]]]:
-    """A host for the scheduler and `workers` hosts, each on a veth link of its own to it; yields
-    the scheduler's host and, per worker host, the scheduler's address on that link."""
-    tag = secrets.token_hex(3)
-    net = int(tag[:2], 16)
-    hub = Host(f"ctm-{tag}-s", "", "")
-    leaves = [(Host(f"ctm-{tag}-w{i}", f"ctm{tag}w{i}", f"10.214.{net}.{4 * i + 2}"), f"10.214.{net}.{4 * i + 1}")
-              for i in range(workers)]
-    try:
-        for host in (hub, *(h for h, _ in leaves)):
-            ip("netns", "add", host.netns)
-            ip("-n", host.netns, "link", "set", "lo", "up")
-        for i, (host, hub_address) in enumerate(leaves):
-            hub_end = f"ctm{tag}s{i}"
-            ip("link", "add", hub_end, "netns", hub.netns, "type", "veth", "peer", "name", host.device,
-               "netns", host.netns)
-            for netns, device, address in ((hub.netns, hub_end, hub_address), (host.netns, host.device, host.address)):
-                ip("-n", netns, "addr", "add", f"{address}/30", "dev", device)
-                ip("-n", netns, "link", "set", device, "up")
-        yield hub, leaves
-    finally:
-        for host in (hub, *(h for h, _ in leaves)):
-            subprocess.run(["ip", "netns", "del", host.netns], capture_output=True)
-
-
 @needs_root
 @pytest.mark.root
 @pytest.mark.cluster
@@ -282,15 +255,15 @@ def test_a_campaign_over_two_worker_hosts_brings_every_mcap_back(tmp_path: Path)
     assert local.exit_code == 0, local.output
     out = tmp_path / "out"
     out.mkdir()
-    with star(2) as (hub, leaves), ExitStack() as stack:
-        on_hub = ["ip", "netns", "exec", hub.netns]
+    with star(["w0", "w1"]) as net, ExitStack() as stack:  # the scheduler's host is the star's hub
+        on_hub = net.prefix("hub")
         stack.callback(stop, scheduler(tmp_path, "0.0.0.0", 8786, on_hub))
         scheduler_address(tmp_path)
-        for i, (host, hub_address) in enumerate(leaves):
-            prefix = ["ip", "netns", "exec", host.netns, *HIDING, str(out)]
-            stack.callback(stop, worker(f"tcp://{hub_address}:8786", tmp_path / f"worker{i}.log", prefix,
+        for name in net.hosts:
+            prefix = [*net.prefix(name), *HIDING, str(out)]
+            stack.callback(stop, worker(f"tcp://{net.router_at[name]}:8786", tmp_path / f"worker-{name}.log", prefix,
                                         daemonic=True))
-        address = f"tcp://{leaves[0][1]}:8786"
+        address = f"tcp://{net.router_at['w0']}:8786"
         wait_for_workers(address, 2, on_hub)
         result = subprocess.run([*on_hub, sys.executable, "-m", "ctm.cli", "campaign", str(spec), "--out", str(out),
                                  "--scheduler", address], capture_output=True, text=True, timeout=600)

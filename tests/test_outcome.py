@@ -14,7 +14,7 @@ from pathlib import Path
 
 import msgspec
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from ctm.common.loop import run_loop
@@ -101,6 +101,7 @@ def toml(value: object) -> str:
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(path=st.sampled_from(LEAVES),
        value=st.one_of(NUMBERS, st.lists(NUMBERS, max_size=7), st.booleans(), st.text(max_size=8)))
+@example(path="control.model", value="\x00")  # a name no file can have
 def test_any_override_is_a_clean_error_or_a_scenario_that_runs(path: str, value: object) -> None:
     """Whatever a user sets, the loader and the checks give a ScenarioError naming the problem, or
     the scenario runs 50 ticks in process without an exception."""

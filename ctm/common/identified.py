@@ -60,6 +60,10 @@ def read_model(path: Path) -> IdentifiedModel:
         raise ModelError(f"{path}: {err.strerror or err}") from None
     except tomllib.TOMLDecodeError as err:
         raise ModelError(f"{path}: not valid TOML: {err}") from None
+    except UnicodeDecodeError:
+        raise ModelError(f"{path}: not UTF-8 text (a model file is TOML)") from None
+    except ValueError as err:  # a name no file can have: a NUL in it
+        raise ModelError(f"{str(path)!r} is not a file name: {err}") from None
     return model_of(table, str(path))
 
 

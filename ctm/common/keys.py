@@ -58,6 +58,14 @@ def data_keys(run: str) -> dict[str, str]:
     return {kind: data_key(run, kind) for kind in MESSAGES}
 
 
+def batch_key(run: str) -> str:
+    """Where a lockstep sender puts its Batches (common/messages.py): messages of several ticks that
+    only the recorder reads, each sealed for its own data key."""
+    from ctm.common.messages import BATCH
+
+    return f"{ROOT}/{check_run_id(run)}/{BATCH}"
+
+
 def rearm_key(run: str) -> str:
     """The plant's queryable that takes its gateway out of the safe state (`ctm arm`)."""
     return f"{ROOT}/{check_run_id(run)}/rearm"

@@ -122,6 +122,26 @@ MESSAGES: dict[str, type[msgspec.Struct]] = {
     "event": Event,
 }
 TICK_KINDS = ("state", "torque", "telemetry", "truth")  # one message of each per tick
+TickKind = Literal["state", "torque", "telemetry", "truth"]
+BATCH = "batch"  # the kind (and key chunk) of a Batch
+
+
+class Sealed(msgspec.Struct, frozen=True, kw_only=True):
+    """One message as its sender would have put it on `ctm/<run>/<kind>`: the payload and its seal
+    (common/auth.py: the attachment it would have carried, bound to that key expression and to the
+    sender's counter on it; empty without a run key)."""
+
+    kind: TickKind
+    payload: bytes
+    seal: bytes
+
+
+class Batch(msgspec.Struct, frozen=True, kw_only=True):
+    """Lockstep only: the messages of several ticks that only the recorder reads, put at once on
+    `ctm/<run>/batch` by one sender instead of one by one; each keeps its own seal, checked (and
+    its counter against replays) as if it had come on its own key."""
+
+    messages: list[Sealed]
 
 M = TypeVar("M", bound=msgspec.Struct)
 
@@ -143,6 +163,7 @@ class Codec(Generic[M]):
 
 
 CODECS: dict[str, Codec] = {topic: Codec(kind) for topic, kind in MESSAGES.items()}
+BATCH_CODEC: Codec[Batch] = Codec(Batch)
 
 
 def _concrete(node: dict, components: dict) -> dict:
@@ -175,7 +196,8 @@ def json_schema_bytes(kind: type[msgspec.Struct]) -> bytes:
 
 
 def all_schemas() -> dict[str, dict]:
-    return {kind.__name__: json_schema(kind) for kind in MESSAGES.values()}
+    """Every wire message's schema: the logged ones and the Batch that carries some of them."""
+    return {kind.__name__: json_schema(kind) for kind in (*MESSAGES.values(), Batch)}
 
 
 SCHEMA_HASH = hashlib.sha256(json.dumps(all_schemas(), sort_keys=True).encode()).hexdigest()[:12]

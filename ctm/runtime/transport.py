@@ -8,7 +8,9 @@ runs inside a callback. With the run's key (common/auth.py) every message the no
 carries its seal as the Zenoh attachment, and every message it receives has the Origin its seal
 proves, or None (a forgery); one not newer than the newest from its sender on its channel (a
 replay) never reaches the service: the node drops it, counts it in `replayed` and says so once
-per channel in an Event. Liveliness tokens of the run's services arrive in the same queue; a token
+per channel in an Event. A Batch (lockstep: what only the recorder reads, several ticks at once)
+arrives as the messages it carries, each with the Origin its own seal proves and its own replay
+check, as if it had come on its own key; a Batcher makes them. Liveliness tokens of the run's services arrive in the same queue; a token
 counts only once its holder has proven the run's key (the handshake: a query on its scenario
 queryable with a random nonce, whose reply comes sealed with the nonce by the token's key), and
 then keeps `peers` up to date. A token that proves nothing is ignored and said so; a proven peer
@@ -34,8 +36,8 @@ import msgspec
 import zenoh
 
 from ctm.common.auth import COUNTER_BYTES, Freshness, Origin, Sealer, Verifier, new_nonce, seal, verify
-from ctm.common.keys import data_keys, parse_token, scenario_key, token_key, tokens_of_run
-from ctm.common.messages import CODECS, SCHEMA_HASH, Event
+from ctm.common.keys import batch_key, data_keys, parse_token, scenario_key, token_key, tokens_of_run
+from ctm.common.messages import BATCH, BATCH_CODEC, CODECS, SCHEMA_HASH, Batch, Event, Sealed
 from ctm.common.scenario import Scenario, ScenarioMismatch, differences, from_json, scenario_hash, to_json
 from ctm.runtime.signals import on_stop_signals
 from ctm.runtime.zconfig import EMBEDDED, unseen_hint, zenoh_config  # noqa: F401  (the services' one way to a config)
@@ -91,6 +93,9 @@ def publisher_options(kind: str, mode: str) -> dict:
 
 
 Received = tuple[str, bytes, int, Origin | None]  # (message kind, payload, perf_counter_ns at receipt, origin)
+# How many ticks a lockstep Batch holds: one put instead of that many per batched kind, and what a
+# recorder killed mid-run loses beyond its open chunk.
+BATCH_TICKS = 50
 
 
 class Signed:
@@ -101,6 +106,45 @@ class Signed:
 
     def put(self, payload: bytes) -> None:
         self.publisher.put(payload, attachment=None if self.sealer is None else self.sealer.seal(payload))
+
+
+class Batcher:
+    """Lockstep: the messages of one sender that only the recorder reads, each sealed as if put on
+    its own key, put together as one Batch every `ticks` ticks and when flushed (the run's end,
+    its abort)."""
+
+    def __init__(self, node: Node, ticks: int = BATCH_TICKS) -> None:
+        self.node, self.ticks = node, ticks
+        self._out = node.publisher(BATCH)
+        self._messages: list[Sealed] = []
+        self._since = 0
+
+    def publisher(self, kind: str) -> Batched:
+        return Batched(self, kind, None if self.node.key is None else self.node.sealer(kind))
+
+    def add(self, kind: str, payload: bytes, seal: bytes) -> None:
+        self._messages.append(Sealed(kind=kind, payload=payload, seal=seal))
+
+    def tick(self) -> None:
+        """One tick's messages are in: the Batch goes once it holds `ticks` of them."""
+        self._since += 1
+        if self._since >= self.ticks:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._messages:
+            self._out.put(BATCH_CODEC.encode(Batch(messages=self._messages)))
+        self._messages, self._since = [], 0
+
+
+class Batched:
+    """A publisher of one kind whose messages go into a Batcher's next Batch."""
+
+    def __init__(self, batcher: Batcher, kind: str, sealer: Sealer | None) -> None:
+        self.batcher, self.kind, self.sealer = batcher, kind, sealer
+
+    def put(self, payload: bytes) -> None:
+        self.batcher.add(self.kind, payload, b"" if self.sealer is None else self.sealer.seal(payload))
 
 
 class Node:
@@ -115,7 +159,7 @@ class Node:
         self.service = service
         self.run = run
         self.mode = mode
-        self.keys = data_keys(run)
+        self.keys = data_keys(run) | {BATCH: batch_key(run)}
         self._kind_of = {key: kind for kind, key in self.keys.items()}
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.peers: set[str] = set()
@@ -187,8 +231,12 @@ class Node:
         for thread in self._answering:
             thread.join(timeout)
 
+    def sealer(self, kind: str) -> Sealer:
+        """What seals this service's messages of `kind` (a node with a key only)."""
+        return Sealer(self.key, self.keys[kind], self.service)
+
     def publisher(self, kind: str) -> Signed:
-        sealer = None if self.key is None else Sealer(self.key, self.keys[kind], self.service)
+        sealer = None if self.key is None else self.sealer(kind)
         return Signed(self.session.declare_publisher(self.keys[kind], **publisher_options(kind, self.mode)), sealer)
 
     def verify_query(self, query: zenoh.Query, channel: str) -> Origin | None:
@@ -327,9 +375,10 @@ class Node:
                 return f"the {service} of run {self.run} went away"
             time.sleep(0.005)
 
-    def _take(self, deadline: float | None) -> Received | None:
-        """The next data message before `deadline` (monotonic s; None: no limit), or None: either
-        the time is up, or a liveliness change or a query was handled, so the caller looks again."""
+    def _take(self, deadline: float | None) -> list[Received]:
+        """The data messages of the next arrival before `deadline` (monotonic s; None: no limit): one,
+        a Batch's, or none: the time is up, a replay was dropped, or a liveliness change or a query
+        was handled, so the caller looks again."""
         if self.stopping:
             raise Stopped()
         if self._retries:
@@ -338,21 +387,41 @@ class Node:
         try:
             item = self.inbox.get(timeout=left) if left > 0 else self.inbox.get_nowait()
         except queue.Empty:
-            return None
+            return []
         if item[0] == ALIVE:
             self._on_liveliness(item[1], item[2])
-            return None
+            return []
         if item[0] == PROOF:
             self._proof(*item[1:])
-            return None
+            return []
         if item[0] == UNPROVEN:
             self._unproven(item[1], item[2])
-            return None
+            return []
         if item[0] == QUERY:
             with item[1] as query:
                 self._handlers[item[2]](query)
-            return None
-        return item if self._admitted(item) else None
+            return []
+        return self._data(item)
+
+    def _data(self, item: Received) -> list[Received]:
+        """What of a data message reaches the service: nothing if it is a replay; an authentic
+        Batch's messages, each admitted on its own; else the message itself."""
+        if not self._admitted(item):
+            return []
+        if item[0] != BATCH or item[3] is None:
+            return [item]  # a forged Batch too: the service counts it, unopened
+        return [inner for inner in self._unbatched(item) if self._admitted(inner)]
+
+    def _unbatched(self, item: Received) -> list[Received]:
+        """A Batch's messages, at its arrival, each with the Origin its own seal proves for its own
+        key (or None); a Batch that cannot be decoded stays itself, for the service to report."""
+        try:
+            batch = BATCH_CODEC.decode(item[1])
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            return [item]
+        verify = None if self._verifier is None else self._verifier.verify
+        return [(m.kind, m.payload, item[2],
+                 UNSIGNED if verify is None else verify(self.keys[m.kind], m.payload, m.seal)) for m in batch.messages]
 
     def _admitted(self, item: Received) -> bool:
         """Whether a data message reaches the service: a forgery does (the service counts it), a
@@ -372,22 +441,19 @@ class Node:
 
     def next(self, timeout: float | None = None) -> Received | None:
         """The next data message (oldest first), or None when none came within `timeout` s."""
-        if self._held:
-            return self._held.popleft()
         deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            item = self._take(deadline)
-            if item is not None:
-                return item
-            if deadline is not None and time.monotonic() >= deadline and self.inbox.empty():
+        while not self._held:
+            self._held.extend(self._take(deadline))
+            if not self._held and deadline is not None and time.monotonic() >= deadline and self.inbox.empty():
                 return None
+        return self._held.popleft()
 
     def received(self) -> list[Received]:
         """The data messages already in, oldest first, without waiting or looking at liveliness:
         what a service that is told to stop still owes its output."""
         arrived = [self.inbox.get_nowait() for _ in range(self.inbox.qsize())]
-        items = [*self._held, *(item for item in arrived
-                                if item[0] not in (ALIVE, QUERY, PROOF, UNPROVEN) and self._admitted(item))]
+        items = [*self._held, *(inner for item in arrived if item[0] not in (ALIVE, QUERY, PROOF, UNPROVEN)
+                                for inner in self._data(item))]
         self._held.clear()
         return items
 
@@ -402,9 +468,7 @@ class Node:
                 raise PeerError(f"no {' and no '.join(missing)} for run {self.run} within {timeout:g} s: " + (
                     refused or unseen_hint(self.session, self.zenoh_mode)
                     or "is it running, with the same --run and reachable endpoints?"))
-            item = self._take(deadline)
-            if item is not None:
-                self._held.append(item)
+            self._held.extend(self._take(deadline))
 
     def wait_gone(self, service: str, timeout: float) -> bool:
         """Wait until `service` has left (its work is done), dropping late data; False if it is

@@ -39,7 +39,7 @@ from ctm.common.scenario import Scenario, ScenarioError
 from ctm.common.setup import robot_of
 from ctm.runtime.clock import wait_until
 from ctm.runtime.scheduling import tighten_timer_slack
-from ctm.runtime.transport import Node, PeerError, Stopped, decode, open_node
+from ctm.runtime.transport import Batcher, Node, PeerError, Stopped, decode, open_node
 from ctm.services.gateway.drives import open_drive
 
 PROGRESS_S = 0.5
@@ -123,12 +123,14 @@ class Supervised:
 
 
 class Outputs:
-    """The plant's publishers and encoders, made once."""
+    """The plant's publishers and encoders, made once. In lockstep Truth, which only the recorder
+    reads, goes in Batches (transport.Batcher): one put every BATCH_TICKS ticks instead of one a tick."""
 
     def __init__(self, node: Node) -> None:
         self.node = node
         self._state = node.publisher("state")
-        self._truth = node.publisher("truth")
+        self._batch = Batcher(node) if node.mode == "lockstep" else None
+        self._truth = node.publisher("truth") if self._batch is None else self._batch.publisher("truth")
         self._encode_state = CODECS["state"].encode
         self._encode_truth = CODECS["truth"].encode
 
@@ -140,9 +142,17 @@ class Outputs:
         return sent
 
     def truth(self, t: float, seq: int, truth: Truth | None, events: list[tuple[str, str]]) -> None:
+        """Tick `seq`'s Truth and Events: the end of what the plant sends of a tick."""
         if truth is not None:
             self._truth.put(self._encode_truth(truth))
         self.events(t, seq, events)
+        if self._batch is not None:
+            self._batch.tick()
+
+    def flush(self) -> None:
+        """Send what waits in the Batch: before the run's closing Event, which the log ends with."""
+        if self._batch is not None:
+            self._batch.flush()
 
     def events(self, t: float, seq: int, events: list[tuple[str, str]]) -> None:
         for kind, detail in events:
@@ -337,11 +347,13 @@ def serve(node: Node, plant: PlantSide, out: Outputs, progress: Progress, peer_t
         rearm.ended = True
         stopped = try_to_stop(plant.drive)
         publish_notes(node, plant)
+        out.flush()
         detail = "; ".join(filter(None, [str(err) or "stopped by a signal", stopped]))
         node.event(plant.t, "aborted", detail, plant.k, counts=plant.final_counts(replayed=node.replayed["torque"]))
         leave_after_the_recorder(node)
         raise
     rearm.ended = True
+    out.flush()
     node.event(plant.t, "end", f"{plant.k} ticks", plant.k,
                counts=plant.final_counts(**loop, replayed=node.replayed["torque"]))
     leave_after_the_recorder(node)

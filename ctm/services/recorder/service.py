@@ -9,38 +9,90 @@ SIGTERM or SIGINT too, once it has written what had already arrived. A message i
 decode, or one with a NaN that the JSON log cannot carry, goes into the log as an Event
 instead: never a crash, never a log that cannot be read. Beside the run's messages it writes
 the viewers' (ctm.runtime.views): the arm's frames and links for the 3D panel, the Events as log lines.
+
+In lockstep, part of each tick comes in Batches (the plant's Truth, ctm's controller's Telemetry:
+the node hands over their messages one by one), up to a Batch later than the tick's State; the
+recorder holds each tick until all of it is in and writes it State first, ticks in order, so that
+a chunk of the log still holds whole ticks. Realtime is written as it arrives.
 """
 
 from __future__ import annotations
 
+import heapq
 import os
 import time
 from collections import Counter
+from typing import Callable
 from pathlib import Path
 
 import msgspec
 import zenoh
 
 from ctm.common.keys import run_wildcard
-from ctm.common.messages import CODECS, TICK_KINDS, Event
+from ctm.common.messages import BATCH, CODECS, TICK_KINDS, Event
 from ctm.common.scenario import Scenario
 from ctm.runtime.live import LiveView
 from ctm.runtime.log import LogWriter
 from ctm.runtime.views import Views
-from ctm.runtime.transport import Node, PeerError, Received, Stopped, decode, non_finite_field, open_node
+from ctm.runtime.transport import BATCH_TICKS, Node, PeerError, Received, Stopped, decode, non_finite_field, open_node
 
 GRACE_S = 2.0
 # In realtime the recorder is off the loop's path (its data may be dropped): on a small machine, let
 # the plant and the controller have the CPU first, for fewer deadline misses.
 NICENESS = 10
+# How many ticks the recorder holds, waiting for the rest of the oldest: beyond that (a message that
+# never came) it writes the oldest as it is.
+HOLD_TICKS = 4 * BATCH_TICKS
 
 
 def loggable(kind: str, payload: bytes) -> tuple[str, msgspec.Struct]:
     """What to log for one arrival: the message, or an Event that says why it cannot be logged."""
-    message, why = decode(kind, payload) if kind in CODECS else (None, f"message on unknown key {kind}")
+    unknown = "a Batch that cannot be decoded" if kind == BATCH else f"message on unknown key {kind}"
+    message, why = decode(kind, payload) if kind in CODECS else (None, unknown)
     if message is not None and (field := non_finite_field(message)):
         why = f"{kind} with a non-finite {field}, which JSON cannot carry: not logged"
     return ("event", Event(t=0.0, source="recorder", kind="rejected", detail=why)) if why else (kind, message)
+
+
+Write = Callable[[str, msgspec.Struct, int], None]  # (kind, message, arrival)
+
+
+class TickOrder:
+    """Holds the tick messages of each tick until every channel of it is in (or HOLD_TICKS later
+    ticks are waiting), then writes the tick State first; ticks go out in order. A message of a tick
+    already written, or a second one of a kind, is written as it comes."""
+
+    def __init__(self, write: Write, channels: Callable[[], tuple[str, ...]]) -> None:
+        self.write, self.channels = write, channels
+        self.ticks: dict[int, dict[str, tuple[msgspec.Struct, int]]] = {}
+        self.waiting: list[int] = []  # the held ticks' seqs, a heap
+        self.written = -1  # the newest tick written
+
+    def add(self, kind: str, message: msgspec.Struct, received: int) -> None:
+        seq = message.seq
+        tick = self.ticks.get(seq)
+        if seq <= self.written or (tick is not None and kind in tick):
+            self.write(kind, message, received)
+            return
+        if tick is None:
+            tick = self.ticks[seq] = {}
+            heapq.heappush(self.waiting, seq)
+        tick[kind] = (message, received)
+        complete = len(self.channels())
+        while self.waiting and (len(self.ticks[self.waiting[0]]) >= complete or len(self.waiting) > HOLD_TICKS):
+            self._write(heapq.heappop(self.waiting))
+
+    def _write(self, seq: int) -> None:
+        tick = self.ticks.pop(seq)
+        for kind in TICK_KINDS:
+            if kind in tick:
+                self.write(kind, *tick[kind])
+        self.written = max(self.written, seq)
+
+    def flush(self) -> None:
+        """Write every tick still held, in order."""
+        while self.waiting:
+            self._write(heapq.heappop(self.waiting))
 
 
 class Recording:
@@ -48,11 +100,12 @@ class Recording:
 
     Log time is the run's own time: the wall-clock time of tick 0 (the plant's start Event) plus
     each message's `t`, so that every message of a tick shares one time and the viewer's timeline
-    spans the run; publish time is when the message arrived. What arrives before the start Event
-    waits for it."""
+    spans the run; publish time is when the message arrived (a Batch's messages: when it did). What
+    arrives before the start Event waits for it. In lockstep the ticks pass through a TickOrder."""
 
-    def __init__(self, writer: LogWriter, live: LiveView | None) -> None:
+    def __init__(self, writer: LogWriter, live: LiveView | None, lockstep: bool = False) -> None:
         self.writer, self.live = writer, live
+        self.order = TickOrder(self._write, lambda: self.channels) if lockstep else None
         self.to_wall = time.time_ns() - time.perf_counter_ns()  # arrivals are stamped on the monotonic clock
         self.tick0: int | None = None  # wall-clock ns of tick 0, from the plant's start Event
         self.waiting: list[tuple[str, msgspec.Struct, int]] = []  # (kind, message, arrival) before it
@@ -97,6 +150,12 @@ class Recording:
         self._log("event", event, time.perf_counter_ns() if received is None else received)
 
     def _log(self, kind: str, message: msgspec.Struct, received: int) -> None:
+        if self.order is not None and kind in TICK_KINDS:
+            self.order.add(kind, message, received)
+        else:
+            self._write(kind, message, received)
+
+    def _write(self, kind: str, message: msgspec.Struct, received: int) -> None:
         arrival = received + self.to_wall
         own = kind == "event" and message.source == "recorder"
         log_time = arrival if self.tick0 is None or own else self.tick0 + round(message.t * 1e9)
@@ -108,9 +167,11 @@ class Recording:
     def close(self, replayed: str = "") -> None:
         """Log what still waits for a start Event that never came (at its arrival time), and the
         counts of forged messages and of the `replayed` ones the node dropped."""
+        if self.order is not None:
+            self.order.flush()  # on the run's time: before it is forgotten
         self.tick0 = None
         for waiting in self.waiting:
-            self._log(*waiting)
+            self._write(*waiting)
         self.waiting.clear()
         if self.forged:
             counted = ", ".join(f"{n} {kind}" for kind, n in sorted(self.forged.items()))
@@ -134,7 +195,7 @@ class Recording:
 def record(node: Node, writer: LogWriter, live: LiveView | None = None) -> Event:
     """Write messages (and show them live) until the run is over and complete; returns the
     plant's closing Event. Stopped or left, it first writes what had already arrived."""
-    recording = Recording(writer, live)
+    recording = Recording(writer, live, lockstep=node.mode == "lockstep")
     try:
         while not recording.finished():
             item = node.next(recording.time_left())

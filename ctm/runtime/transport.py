@@ -410,17 +410,17 @@ class Node:
             return []
         if item[0] != BATCH or item[3] is None:
             return [item]  # a forged Batch too: the service counts it, unopened
-        return [inner for inner in self._unbatched(item) if self._admitted(inner)]
-
-    def _unbatched(self, item: Received) -> list[Received]:
-        """A Batch's messages, at its arrival, each with the Origin its own seal proves for its own
-        key (or None); a Batch that cannot be decoded stays itself, for the service to report."""
         try:
             batch = BATCH_CODEC.decode(item[1])
         except (msgspec.DecodeError, msgspec.ValidationError):
-            return [item]
+            return [item]  # for the service to report
+        return [inner for inner in self._unbatched(batch, item[2]) if self._admitted(inner)]
+
+    def _unbatched(self, batch: Batch, received: int) -> list[Received]:
+        """A Batch's messages, at its arrival, each with the Origin its own seal proves for its own key
+        (or None)."""
         verify = None if self._verifier is None else self._verifier.verify
-        return [(m.kind, m.payload, item[2],
+        return [(m.kind, m.payload, received,
                  UNSIGNED if verify is None else verify(self.keys[m.kind], m.payload, m.seal)) for m in batch.messages]
 
     def _admitted(self, item: Received) -> bool:

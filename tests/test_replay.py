@@ -1,6 +1,7 @@
 """Strangers beside a lockstep run. Messages are bound to their run, channel and place in their
 sender's stream: a replayer re-sends everything it captures (States, Torques, Telemetry, Truth,
-Events; Telemetry on the torque key too), and a previous run's capture is re-sent into the next run
+Events; Telemetry on the torque key too; each message of a lockstep Batch on its own key too), and
+a previous run's capture is re-sent into the next run
 under the same key bytes; tokens count only once proven: a stranger's, before and during the run,
 count for nothing. No figure of any run moves; the logs count what was dropped or ignored."""
 
@@ -19,6 +20,7 @@ import zenoh
 from ctm.apps.inproc import run_inproc
 from ctm.apps.launch import free_port, run_distributed
 from ctm.common.keys import token_key
+from ctm.common.messages import BATCH_CODEC
 from ctm.common.metrics import evaluate
 from ctm.common.result import as_dict
 from ctm.common.scenario import load_scenario
@@ -33,7 +35,8 @@ Captured = Heard
 
 class Replayer(Eavesdropper):
     """A session on the run's network that re-sends, from a thread of its own, every message of
-    `run` it hears (and each Telemetry once more on the torque key), and anything given to `send`."""
+    `run` it hears (each message of a Batch on its own key too, and each Telemetry once more on the
+    torque key), and anything given to `send`."""
 
     def __init__(self, endpoint: str, run: str) -> None:
         super().__init__(endpoint)
@@ -43,9 +46,14 @@ class Replayer(Eavesdropper):
         self.start()
 
     def act(self, key: str, payload: bytes, attachment: bytes | None) -> None:
-        self.send(key, payload, attachment)
-        if key.endswith("/telemetry"):
-            self.send(key.rsplit("/", 1)[0] + "/torque", payload, attachment)
+        run_key, kind = key.rsplit("/", 1)
+        heard = [(kind, payload, attachment)]
+        if kind == "batch":  # and each message of a Batch on the key it was sealed for
+            heard += [(m.kind, m.payload, m.seal) for m in BATCH_CODEC.decode(payload).messages]
+        for kind, payload, attachment in heard:
+            self.send(f"{run_key}/{kind}", payload, attachment)
+            if kind == "telemetry":
+                self.send(f"{run_key}/torque", payload, attachment)
 
     def send(self, key: str, payload: bytes, attachment: bytes | None) -> None:
         self.session.put(key, payload, attachment=attachment)
@@ -99,8 +107,9 @@ def test_a_replayer_and_a_previous_runs_capture_change_no_figure_and_the_logs_co
     scenario = load_scenario("paper-2link", ["duration=1"])
     key = write_key(tmp_path / "first.key", "first")
     first, captured, sent = attacked_run(tmp_path, scenario, "first", key)
-    assert sent > 2 * scenario.steps and {k.rsplit("/", 1)[1] for k, _, _ in captured} >= {
-        "state", "torque", "telemetry", "truth", "event"}
+    heard = {k.rsplit("/", 1)[1] for k, _, _ in captured} | {
+        m.kind for k, payload, _ in captured if k.endswith("/batch") for m in BATCH_CODEC.decode(payload).messages}
+    assert sent > 2 * scenario.steps and heard >= {"state", "torque", "telemetry", "truth", "event", "batch"}
     assert_figures_of_inproc(first, scenario)
     log = read_log(Path(first["mcap"]))
     end = next(e for e in log.events if e["kind"] == "end" and e["source"] == "plant")

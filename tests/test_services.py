@@ -36,7 +36,7 @@ from ctm.common.setup import gateway_of
 from ctm.apps.launch import LaunchError, Services, commands, free_port, run_distributed
 from ctm.runtime.log import read_log
 from ctm.runtime.runkey import read_key, write_key
-from ctm.runtime.transport import open_node, zenoh_config
+from ctm.runtime.transport import BATCH_TICKS, open_node, zenoh_config
 from loaded import RATE_HZ
 from test_transport import state
 
@@ -251,12 +251,13 @@ def test_a_killed_controller_aborts_the_run_and_the_log_keeps_every_tick_until_t
     assert log.complete and 300 <= log.trace.ticks < scenario.steps
     assert [e["kind"] for e in log.events if e["source"] == "plant"][-1] == "aborted"
     # Every tick the plant made is logged, up to the State the controller died answering. The
-    # controller's last Torque may have reached the plant and not the recorder (a separate link), and
-    # its last Telemetry, put after that Torque, may not have left at all: seen in CI and with both
-    # cores hogged. So what the controller sent may lag the plant's channels by one tick, no more.
+    # controller's last Torque may have reached the plant and not the recorder (a separate link): seen
+    # in CI and with both cores hogged. So its Torques may lag the plant's channels by one tick, no
+    # more; its Telemetry, which goes in Batches in lockstep, by at most the Batch it had not sent.
     assert log.counts["truth"] == log.counts["state"] - 1
-    for controller_count in (log.counts["torque"], log.counts["telemetry"], log.trace.ticks):
-        assert log.counts["truth"] - 1 <= controller_count <= log.counts["truth"]
+    assert log.counts["truth"] - 1 <= log.counts["torque"] <= log.counts["truth"]
+    for telemetry_count in (log.counts["telemetry"], log.trace.ticks):
+        assert log.counts["truth"] - 1 - BATCH_TICKS <= telemetry_count <= log.counts["truth"]
     # `ctm evaluate` calls it aborted, says why, and counts from the aborted Event, not the last State.
     evaluated = subprocess.run([sys.executable, "-m", "ctm.cli", "evaluate", str(mcap), "--json"],
                                capture_output=True, text=True, timeout=60)

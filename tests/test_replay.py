@@ -119,7 +119,9 @@ def test_a_replayer_and_a_previous_runs_capture_change_no_figure_and_the_logs_co
     assert {("plant", "replayed"), ("controller", "replayed"), ("recorder", "replayed")} <= said
     recorder = next(e["detail"] for e in log.events if e["source"] == "recorder" and e["kind"] == "replayed"
                     and e["detail"].startswith("not logged"))
-    assert all(kind in recorder for kind in ("event", "state", "torque", "telemetry", "truth")), recorder
+    # In lockstep the recorder takes States and Torques from the Batches, not from their keys: the
+    # replays of those are the controller's and the plant's to drop (said above).
+    assert all(kind in recorder for kind in ("event", "telemetry", "truth", "batch")), recorder
     assert [e["kind"] for e in log.events if e["source"] == "plant"].count("start") == 1
 
     # The key file of the first run is refused by name for another; under the same key bytes anyway,

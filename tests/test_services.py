@@ -250,14 +250,12 @@ def test_a_killed_controller_aborts_the_run_and_the_log_keeps_every_tick_until_t
     log = read_log(mcap)
     assert log.complete and 300 <= log.trace.ticks < scenario.steps
     assert [e["kind"] for e in log.events if e["source"] == "plant"][-1] == "aborted"
-    # Every tick the plant made is logged, up to the State the controller died answering. The
-    # controller's last Torque may have reached the plant and not the recorder (a separate link): seen
-    # in CI and with both cores hogged. So its Torques may lag the plant's channels by one tick, no
-    # more; its Telemetry, which goes in Batches in lockstep, by at most the Batch it had not sent.
+    # Every tick the plant made is logged, up to the State the controller died answering. What the
+    # controller sent goes to the recorder in Batches in lockstep: the log lacks at most the Batch it
+    # had not sent when it was killed, and the last tick's.
     assert log.counts["truth"] == log.counts["state"] - 1
-    assert log.counts["truth"] - 1 <= log.counts["torque"] <= log.counts["truth"]
-    for telemetry_count in (log.counts["telemetry"], log.trace.ticks):
-        assert log.counts["truth"] - 1 - BATCH_TICKS <= telemetry_count <= log.counts["truth"]
+    for controller_count in (log.counts["torque"], log.counts["telemetry"], log.trace.ticks):
+        assert log.counts["truth"] - 1 - BATCH_TICKS <= controller_count <= log.counts["truth"]
     # `ctm evaluate` calls it aborted, says why, and counts from the aborted Event, not the last State.
     evaluated = subprocess.run([sys.executable, "-m", "ctm.cli", "evaluate", str(mcap), "--json"],
                                capture_output=True, text=True, timeout=60)

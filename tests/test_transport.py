@@ -226,3 +226,18 @@ def test_a_session_that_sees_nothing_is_told_why_from_its_links() -> None:
             time.sleep(0.05)
         assert "a Zenoh peer linked to a router only" in unseen_hint(peer, "peer")
         assert unseen_hint(peer, "client") == ""
+
+
+def test_what_a_service_batches_is_taken_only_from_its_sealed_answer() -> None:
+    with ExitStack() as stack:
+        plant, recorder, endpoint = pair(stack, "t-batched", "recorder")
+        controller = stack.enter_context(open_node("controller", "t-batched", "lockstep",
+                                                   zenoh_config(connect=[endpoint], env={}), new_key()))
+        plant.offer_batched(("state", "truth"))
+        controller.offer_batched(("torque", "telemetry"))  # it holds another key: a stranger
+        for node in (plant, recorder, controller):
+            node.announce()
+        recorder.wait_for(["plant"], 5.0)
+        assert recorder.batched_by("plant") == {"state", "truth"}
+        assert recorder.batched_by("controller") == frozenset()  # its answer proves nothing
+        assert recorder.batched_by("injector") == frozenset()  # no such service: nothing batched

@@ -66,6 +66,12 @@ def batch_key(run: str) -> str:
     return f"{ROOT}/{check_run_id(run)}/{BATCH}"
 
 
+def batched_key(run: str, service: str) -> str:
+    """Each lockstep service's queryable that says which message kinds it sends in Batches (JSON
+    list), sealed as the handshake's reply is: what the recorder need not subscribe to."""
+    return f"{ROOT}/{check_run_id(run)}/batched/{service}"
+
+
 def rearm_key(run: str) -> str:
     """The plant's queryable that takes its gateway out of the safe state (`ctm arm`)."""
     return f"{ROOT}/{check_run_id(run)}/rearm"

@@ -36,7 +36,7 @@ import msgspec
 import zenoh
 
 from ctm.common.auth import COUNTER_BYTES, Freshness, Origin, Sealer, Verifier, new_nonce, seal, verify
-from ctm.common.keys import batch_key, data_keys, parse_token, scenario_key, token_key, tokens_of_run
+from ctm.common.keys import batch_key, batched_key, data_keys, parse_token, scenario_key, token_key, tokens_of_run
 from ctm.common.messages import BATCH, BATCH_CODEC, CODECS, SCHEMA_HASH, Batch, Event, Sealed
 from ctm.common.scenario import Scenario, ScenarioMismatch, differences, from_json, scenario_hash, to_json
 from ctm.runtime.signals import on_stop_signals
@@ -104,8 +104,11 @@ class Signed:
     def __init__(self, publisher: zenoh.Publisher, sealer: Sealer | None) -> None:
         self.publisher, self.sealer = publisher, sealer
 
-    def put(self, payload: bytes) -> None:
-        self.publisher.put(payload, attachment=None if self.sealer is None else self.sealer.seal(payload))
+    def put(self, payload: bytes) -> bytes:
+        """Put `payload`; returns its seal (b"" without a key)."""
+        sealed = None if self.sealer is None else self.sealer.seal(payload)
+        self.publisher.put(payload, attachment=sealed)
+        return sealed or b""
 
 
 class Batcher:
@@ -182,7 +185,7 @@ class Node:
         self._declared = [session.liveliness().declare_subscriber(tokens_of_run(run), self._on_token, history=True)]
         self._events = self.publisher("event")
         # Every node answers the handshake; a tool outside the experiment (no scenario) with `null`.
-        self._serve_scenario(scenario_key(run, service), b"null" if scenario is None else to_json(scenario))
+        self._serve(scenario_key(run, service), b"null" if scenario is None else to_json(scenario))
 
     # Callbacks: no Zenoh calls here, only the queue.
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -206,7 +209,7 @@ class Node:
         self._declared.append(self.session.declare_queryable(
             key_expr, lambda query: self.inbox.put((QUERY, query, key_expr))))
 
-    def _serve_scenario(self, key_expr: str, payload: bytes) -> None:
+    def _serve(self, key_expr: str, payload: bytes) -> None:
         """Answer every query on `key_expr` with `payload`, sealed by this node's token key with the
         query's nonce (its 8-byte payload; 0 without), from a thread of its own: two services that
         ask each other at once (each from its loop) must not wait for each other's loop."""
@@ -224,6 +227,29 @@ class Node:
         thread = threading.Thread(target=answer, daemon=True, name=f"answers {key_expr}")
         thread.start()
         self._answering.append(thread)
+
+    def offer_batched(self, kinds: Sequence[str]) -> None:
+        """Say, to whoever asks (the recorder, before it subscribes), that this service sends its
+        messages of `kinds` in Batches (each message of them, too, put on its own key or not)."""
+        self._serve(batched_key(self.run, self.service), json.dumps(list(kinds)).encode())
+
+    def batched_by(self, service: str, timeout: float = SCENARIO_TIMEOUT_S) -> frozenset[str]:
+        """The kinds the run's proven `service` sends in Batches, by its sealed answer; none if it
+        does not answer (a service of your own need not batch) or the answer proves nothing."""
+        key_expr, nonce = batched_key(self.run, service), new_nonce()
+        tokens = {token for token in self._proven if parse_token(token).service == service}
+        for reply in self.session.get(key_expr, payload=nonce.to_bytes(COUNTER_BYTES, "big"), timeout=timeout):
+            if reply.ok is None:
+                continue
+            payload = reply.ok.payload.to_bytes()
+            attachment = None if reply.ok.attachment is None else reply.ok.attachment.to_bytes()
+            origin = UNSIGNED if self.key is None else verify(self.key, key_expr, payload, attachment)
+            if origin is UNSIGNED or (origin is not None and origin.sender in tokens and origin.counter == nonce):
+                try:
+                    return frozenset(str(kind) for kind in json.loads(payload))
+                except (ValueError, TypeError):
+                    continue
+        return frozenset()
 
     def join_answering(self, timeout: float = 2.0) -> None:
         """Wait for the answering threads, once the session is closed: one still leaving Zenoh's

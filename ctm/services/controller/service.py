@@ -2,8 +2,10 @@
 
 Event-driven, with no timer of its own: each State in gives one Torque and one Telemetry out,
 so whoever publishes State (a simulator or a drive gateway) sets the pace. It subscribes to
-State only, never to Truth. In lockstep its Telemetry, which only the recorder reads, goes in
-Batches (transport.Batcher), sent at the run's last State, its end, or when the controller stops. A State it cannot use is reported as an Event and skipped; a replayed
+State only, never to Truth. In lockstep what the recorder reads goes in Batches
+(transport.Batcher), sent every BATCH_TICKS ticks, after the run's last Torque and when the
+controller stops: its Telemetry, which only the recorder reads, and each Torque as it was put for
+the plant (the recorder, told so, does not subscribe to Torque then). A State it cannot use is reported as an Event and skipped; a replayed
 one never reaches it (the node drops it), and what was dropped so is told in an Event before the
 last Torque goes, or when the plant ends the run.
 """
@@ -59,6 +61,8 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, key: bytes, peer_ti
         batch = Batcher(node) if scenario.clock.mode == "lockstep" else None
         torques = node.publisher("torque")
         telemetry = node.publisher("telemetry") if batch is None else batch.publisher("telemetry")
+        if batch is not None:
+            node.offer_batched(("torque", "telemetry"))
         node.announce()
         node.wait_for(("plant",), peer_timeout)
         node.required = frozenset({"plant"})
@@ -100,9 +104,11 @@ def answer(node: Node, controller: ControllerSide, dof: int, last: int, torques:
         torque, telemetry_message = controller.step(state)
         if state.seq == last:
             tell_replays(node, state.t)
-        torques.put(encode_torque(torque))
+        payload = encode_torque(torque)
+        sealed = torques.put(payload)
         telemetry.put(encode_telemetry(telemetry_message))
         if batch is not None:
+            batch.add("torque", payload, sealed)
             batch.tick()
         if state.seq == last:  # not >=: a stray State from outside must not end the run
             break

@@ -123,14 +123,18 @@ class Supervised:
 
 
 class Outputs:
-    """The plant's publishers and encoders, made once. In lockstep Truth, which only the recorder
-    reads, goes in Batches (transport.Batcher): one put every BATCH_TICKS ticks instead of one a tick."""
+    """The plant's publishers and encoders, made once. In lockstep what the recorder reads goes in
+    Batches (transport.Batcher), one put every BATCH_TICKS ticks: Truth, which only the recorder
+    reads, and each State as it was put for the controller (the recorder, told so, does not
+    subscribe to State then)."""
 
     def __init__(self, node: Node) -> None:
         self.node = node
         self._state = node.publisher("state")
         self._batch = Batcher(node) if node.mode == "lockstep" else None
         self._truth = node.publisher("truth") if self._batch is None else self._batch.publisher("truth")
+        if self._batch is not None:
+            node.offer_batched(("state", "truth"))
         self._encode_state = CODECS["state"].encode
         self._encode_truth = CODECS["truth"].encode
 
@@ -138,7 +142,9 @@ class Outputs:
         """Publish `state`; returns when it left (perf_counter ns), the start of its round trip."""
         payload = self._encode_state(state)
         sent = time.perf_counter_ns()
-        self._state.put(payload)
+        sealed = self._state.put(payload)
+        if self._batch is not None:
+            self._batch.add("state", payload, sealed)
         return sent
 
     def truth(self, t: float, seq: int, truth: Truth | None, events: list[tuple[str, str]]) -> None:

@@ -216,6 +216,22 @@ def record(node: Node, writer: LogWriter, live: LiveView | None = None) -> Event
     return recording.closing
 
 
+def subscribe(node: Node, peer_timeout: float) -> None:
+    """Subscribe to everything of the run, and return once the plant and the controller are proven.
+    In lockstep key by key, and not to the State or the Torque the plant or the controller says it
+    sends in its Batches (asked once both are proven, before this recorder announces itself, so
+    before tick 0): nothing then crosses to the recorder a tick. A plant or controller that does
+    not batch them (one of your own) is heard as ever."""
+    lockstep = node.mode == "lockstep"
+    for key_expr in [node.keys[kind] for kind in ("event", "telemetry", "truth", BATCH)] if lockstep else [
+            run_wildcard(node.run)]:
+        node.subscribe(key_expr)
+    node.wait_for(("plant", "controller"), peer_timeout)
+    for kind, sender in (("state", "plant"), ("torque", "controller")) if lockstep else ():
+        if kind not in node.batched_by(sender):
+            node.subscribe(node.keys[kind])
+
+
 def main(scenario: Scenario, config: zenoh.Config, run: str, out: Path, key: bytes, peer_timeout: float = 10.0,
          live_port: int | None = None) -> None:
     """Record one run into `out` (an .mcap path); with `live_port`, serve it to Foxglove as it goes."""
@@ -224,8 +240,7 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, out: Path, key: byt
     live = None if live_port is None else LiveView(live_port)
     try:
         with open_node("recorder", run, scenario.clock.mode, config, key, scenario) as node:
-            node.subscribe(run_wildcard(run))
-            node.wait_for(("plant", "controller"), peer_timeout)
+            subscribe(node, peer_timeout)
             node.required = frozenset({"plant"})
             writer = LogWriter(out, scenario, run, views=Views(scenario))
             try:

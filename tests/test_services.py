@@ -28,6 +28,7 @@ from ctm.common.auth import seal, verify
 from ctm.common.keys import rearm_key, scenario_key
 from ctm.apps.inproc import run_inproc
 from ctm.common.messages import CODECS, Torque
+from ctm.common.loop import ControllerSide
 from ctm.common.metrics import evaluate
 from ctm.common.result import RunResult
 from ctm.common.robots import load_robot
@@ -452,3 +453,39 @@ def test_a_service_refused_a_realtime_priority_says_so_and_carries_on(tmp_path: 
                          capture_output=True, text=True, timeout=60)
     assert "controller: SCHED_FIFO refused (Operation not permitted)" in out.stderr
     assert out.returncode == 1 and "no plant for run humble within 1 s" in out.stderr
+
+
+@pytest.mark.processes
+def test_a_controller_that_does_not_batch_is_heard_per_tick_and_the_log_is_the_inprocess_runs(tmp_path: Path) -> None:
+    """A lockstep controller of your own (docs/distributed.md) puts each Torque and Telemetry on its
+    key and answers no `batched` query: the recorder subscribes to them, and the log holds every
+    tick of the in-process run, beside the plant's batched State and Truth."""
+    scenario = load_scenario("paper-2link", ["duration=1"])
+    run = "own-controller"
+    spec, endpoint, mcap = tmp_path / "scenario.json", f"tcp/127.0.0.1:{free_port()}", tmp_path / "run.mcap"
+    spec.write_bytes(to_json(scenario))
+    key_file = write_key_file(tmp_path, run)
+    argv = commands(spec, run, mcap, endpoint, 30.0, key_file)
+    services = Services({name: argv[name] for name in ("plant", "recorder")}, tmp_path)
+    controller = ControllerSide(scenario)
+    try:
+        with open_node("controller", run, "lockstep", zenoh_config(connect=[endpoint], env={}),
+                       read_key(key_file, run), scenario) as node:
+            node.subscribe(node.keys["state"])
+            torques, telemetry = node.publisher("torque"), node.publisher("telemetry")
+            node.announce()
+            node.wait_for(["plant"], 60.0)
+            while services.procs["plant"].poll() is None:  # it leaves after the recorder has finalised
+                if (item := node.next(0.2)) is not None and item[3]:
+                    torque, told = controller.step(CODECS["state"].decode(item[1]))
+                    torques.put(CODECS["torque"].encode(torque))
+                    telemetry.put(CODECS["telemetry"].encode(told))
+        codes = {name: proc.wait(timeout=60) for name, proc in services.procs.items()}
+    finally:
+        services.stop()
+    assert codes == {"plant": 0, "recorder": 0}, {name: services.tail(name) for name in codes}
+    log, reference = read_log(mcap), run_inproc(scenario)
+    assert log.complete and {kind: log.counts[kind] for kind in TICK_KINDS} == dict.fromkeys(TICK_KINDS, scenario.steps)
+    for field in FIELDS:
+        np.testing.assert_allclose(getattr(log.trace, field), getattr(reference, field), rtol=0, atol=1e-9,
+                                   err_msg=field)

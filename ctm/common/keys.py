@@ -59,8 +59,8 @@ def data_keys(run: str) -> dict[str, str]:
 
 
 def batch_key(run: str) -> str:
-    """Where a lockstep sender puts its Batches (common/messages.py): messages of several ticks that
-    only the recorder reads, each sealed for its own data key."""
+    """Where a lockstep sender puts its Batches (common/messages.py): what it has for the recorder
+    over several ticks, each message sealed for its own data key."""
     from ctm.common.messages import BATCH
 
     return f"{ROOT}/{check_run_id(run)}/{BATCH}"

@@ -137,9 +137,9 @@ class Sealed(msgspec.Struct, frozen=True, kw_only=True):
 
 
 class Batch(msgspec.Struct, frozen=True, kw_only=True):
-    """Lockstep only: the messages of several ticks that only the recorder reads, put at once on
-    `ctm/<run>/batch` by one sender instead of one by one; each keeps its own seal, checked (and
-    its counter against replays) as if it had come on its own key."""
+    """Lockstep only: what one sender has for the recorder over several ticks, put at once on
+    `ctm/<run>/batch` instead of one message a tick; each message keeps its own seal, checked (and
+    its counter against replays) as if it had come on its own key (docs/distributed.md, Batches)."""
 
     messages: list[Sealed]
 

@@ -8,14 +8,14 @@ runs inside a callback. With the run's key (common/auth.py) every message the no
 carries its seal as the Zenoh attachment, and every message it receives has the Origin its seal
 proves, or None (a forgery); one not newer than the newest from its sender on its channel (a
 replay) never reaches the service: the node drops it, counts it in `replayed` and says so once
-per channel in an Event. A Batch (lockstep: what only the recorder reads, several ticks at once)
-arrives as the messages it carries, each with the Origin its own seal proves and its own replay
-check, as if it had come on its own key; a Batcher makes them. Liveliness tokens of the run's services arrive in the same queue; a token
-counts only once its holder has proven the run's key (the handshake: a query on its scenario
-queryable with a random nonce, whose reply comes sealed with the nonce by the token's key), and
-then keeps `peers` up to date. A token that proves nothing is ignored and said so; a proven peer
-with another schema hash, a required peer that goes away, or SIGTERM ends the service's loop with
-an exception that carries the message to print.
+per channel in an Event. A Batch (lockstep: what a sender has for the recorder, several ticks at
+once) arrives as the messages it carries, each with the Origin its own seal proves and its own
+replay check, as if it had come on its own key; a Batcher makes them. Liveliness tokens of the
+run's services arrive in the same queue; a token counts only once its holder has proven the run's
+key (the handshake: a query on its scenario queryable with a random nonce, whose reply comes sealed
+with the nonce by the token's key), and then keeps `peers` up to date. A token that proves nothing
+is ignored and said so; a proven peer with another schema hash, a required peer that goes away, or
+SIGTERM ends the service's loop with an exception that carries the message to print.
 """
 
 from __future__ import annotations
@@ -112,9 +112,9 @@ class Signed:
 
 
 class Batcher:
-    """Lockstep: the messages of one sender that only the recorder reads, each sealed as if put on
-    its own key, put together as one Batch every `ticks` ticks and when flushed (the run's end,
-    its abort)."""
+    """Lockstep: what one sender has for the recorder, each message with its seal for its own key
+    (as put there, or made for it alone: `publisher`), put together as one Batch every `ticks`
+    ticks and when flushed (the run's end, its abort, a signal)."""
 
     def __init__(self, node: Node, ticks: int = BATCH_TICKS) -> None:
         self.node, self.ticks = node, ticks
@@ -123,6 +123,7 @@ class Batcher:
         self._since = 0
 
     def publisher(self, kind: str) -> Batched:
+        """A publisher of `kind` whose messages go only into the Batches."""
         return Batched(self, kind, None if self.node.key is None else self.node.sealer(kind))
 
     def add(self, kind: str, payload: bytes, seal: bytes) -> None:
@@ -146,8 +147,11 @@ class Batched:
     def __init__(self, batcher: Batcher, kind: str, sealer: Sealer | None) -> None:
         self.batcher, self.kind, self.sealer = batcher, kind, sealer
 
-    def put(self, payload: bytes) -> None:
-        self.batcher.add(self.kind, payload, b"" if self.sealer is None else self.sealer.seal(payload))
+    def put(self, payload: bytes) -> bytes:
+        """Seal `payload` and keep it for the next Batch; returns its seal (b"" without a key)."""
+        sealed = b"" if self.sealer is None else self.sealer.seal(payload)
+        self.batcher.add(self.kind, payload, sealed)
+        return sealed
 
 
 class Node:

@@ -5,9 +5,9 @@ so whoever publishes State (a simulator or a drive gateway) sets the pace. It su
 State only, never to Truth. In lockstep what the recorder reads goes in Batches
 (transport.Batcher), sent every BATCH_TICKS ticks, after the run's last Torque and when the
 controller stops: its Telemetry, which only the recorder reads, and each Torque as it was put for
-the plant (the recorder, told so, does not subscribe to Torque then). A State it cannot use is reported as an Event and skipped; a replayed
-one never reaches it (the node drops it), and what was dropped so is told in an Event before the
-last Torque goes, or when the plant ends the run.
+the plant (the recorder, told so, does not subscribe to Torque then). A State it cannot use is
+reported as an Event and skipped; a replayed one never reaches it (the node drops it), and what
+was dropped so is told in an Event before the last Torque goes, or when the plant ends the run.
 """
 
 from __future__ import annotations

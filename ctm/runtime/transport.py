@@ -242,7 +242,9 @@ class Node:
         does not answer (a service of your own need not batch) or the answer proves nothing."""
         key_expr, nonce = batched_key(self.run, service), new_nonce()
         tokens = {token for token in self._proven if parse_token(token).service == service}
-        for reply in self.session.get(key_expr, payload=nonce.to_bytes(COUNTER_BYTES, "big"), timeout=timeout):
+        replies = self.session.get(key_expr, payload=nonce.to_bytes(COUNTER_BYTES, "big"), target=zenoh.QueryTarget.ALL,
+                                   consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
+        for reply in replies:  # from every queryable there: a stranger's cannot hide the service's
             if reply.ok is None:
                 continue
             payload = reply.ok.payload.to_bytes()

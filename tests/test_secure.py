@@ -172,3 +172,28 @@ def test_only_the_holders_of_the_right_certificates_can_connect_drive_listen_or_
     assert recorder_arms.returncode == 1 and "no plant of this run answered" in recorder_err
 
 
+
+
+@pytest.mark.processes
+def test_a_lockstep_run_through_the_secured_router_logs_every_tick_from_the_batches(tmp_path: Path) -> None:
+    """The access-control list lets the plant and the controller put their Batches and answer what
+    they batch: the recorder, hearing no State or Torque a tick, still logs every tick once."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    root = deployment(tmp_path, endpoint)
+    router = subprocess.Popen([sys.executable, str(SECURE.parent / "router.py"), str(root / "router.json5"),
+                               "--listen", endpoint], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    scenario = load_scenario("paper-2link", ["duration=1"])
+    mcap, spec = tmp_path / f"{RUN}.mcap", tmp_path / "scenario.json"
+    spec.write_bytes(to_json(scenario))
+    with tempfile.TemporaryDirectory() as scratch:
+        services = Services(service_commands(root, spec, mcap), Path(scratch))
+        try:
+            codes = {name: proc.wait(timeout=120) for name, proc in services.procs.items()}
+            assert set(codes.values()) == {0}, {name: services.tail(name) for name in codes}
+        finally:
+            services.stop()
+            router.terminate()
+            router.wait(timeout=10)
+    log = read_log(mcap)
+    assert log.complete and log.counts == {**dict.fromkeys(("state", "torque", "telemetry", "truth"), scenario.steps),
+                                           "event": 2}, log.counts  # no replay said: each message came once

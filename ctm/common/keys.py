@@ -58,6 +58,20 @@ def data_keys(run: str) -> dict[str, str]:
     return {kind: data_key(run, kind) for kind in MESSAGES}
 
 
+def batch_key(run: str) -> str:
+    """Where a lockstep sender puts its Batches (common/messages.py): what it has for the recorder
+    over several ticks, each message sealed for its own data key."""
+    from ctm.common.messages import BATCH
+
+    return f"{ROOT}/{check_run_id(run)}/{BATCH}"
+
+
+def batched_key(run: str, service: str) -> str:
+    """Each lockstep service's queryable that says which message kinds it sends in Batches (JSON
+    list), sealed as the handshake's reply is: what the recorder need not subscribe to."""
+    return f"{ROOT}/{check_run_id(run)}/batched/{service}"
+
+
 def rearm_key(run: str) -> str:
     """The plant's queryable that takes its gateway out of the safe state (`ctm arm`)."""
     return f"{ROOT}/{check_run_id(run)}/rearm"

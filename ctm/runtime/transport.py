@@ -8,12 +8,14 @@ runs inside a callback. With the run's key (common/auth.py) every message the no
 carries its seal as the Zenoh attachment, and every message it receives has the Origin its seal
 proves, or None (a forgery); one not newer than the newest from its sender on its channel (a
 replay) never reaches the service: the node drops it, counts it in `replayed` and says so once
-per channel in an Event. Liveliness tokens of the run's services arrive in the same queue; a token
-counts only once its holder has proven the run's key (the handshake: a query on its scenario
-queryable with a random nonce, whose reply comes sealed with the nonce by the token's key), and
-then keeps `peers` up to date. A token that proves nothing is ignored and said so; a proven peer
-with another schema hash, a required peer that goes away, or SIGTERM ends the service's loop with
-an exception that carries the message to print.
+per channel in an Event. A Batch (lockstep: what a sender has for the recorder, several ticks at
+once) arrives as the messages it carries, each with the Origin its own seal proves and its own
+replay check, as if it had come on its own key; a Batcher makes them. Liveliness tokens of the
+run's services arrive in the same queue; a token counts only once its holder has proven the run's
+key (the handshake: a query on its scenario queryable with a random nonce, whose reply comes sealed
+with the nonce by the token's key), and then keeps `peers` up to date. A token that proves nothing
+is ignored and said so; a proven peer with another schema hash, a required peer that goes away, or
+SIGTERM ends the service's loop with an exception that carries the message to print.
 """
 
 from __future__ import annotations
@@ -34,8 +36,8 @@ import msgspec
 import zenoh
 
 from ctm.common.auth import COUNTER_BYTES, Freshness, Origin, Sealer, Verifier, new_nonce, seal, verify
-from ctm.common.keys import data_keys, parse_token, scenario_key, token_key, tokens_of_run
-from ctm.common.messages import CODECS, SCHEMA_HASH, Event
+from ctm.common.keys import batch_key, batched_key, data_keys, parse_token, scenario_key, token_key, tokens_of_run
+from ctm.common.messages import BATCH, BATCH_CODEC, CODECS, SCHEMA_HASH, Batch, Event, Sealed
 from ctm.common.scenario import Scenario, ScenarioMismatch, differences, from_json, scenario_hash, to_json
 from ctm.runtime.signals import on_stop_signals
 from ctm.runtime.zconfig import EMBEDDED, unseen_hint, zenoh_config  # noqa: F401  (the services' one way to a config)
@@ -91,6 +93,9 @@ def publisher_options(kind: str, mode: str) -> dict:
 
 
 Received = tuple[str, bytes, int, Origin | None]  # (message kind, payload, perf_counter_ns at receipt, origin)
+# How many ticks a lockstep Batch holds: one put instead of that many per batched kind, and what a
+# recorder killed mid-run loses beyond its open chunk.
+BATCH_TICKS = 50
 
 
 class Signed:
@@ -99,8 +104,54 @@ class Signed:
     def __init__(self, publisher: zenoh.Publisher, sealer: Sealer | None) -> None:
         self.publisher, self.sealer = publisher, sealer
 
-    def put(self, payload: bytes) -> None:
-        self.publisher.put(payload, attachment=None if self.sealer is None else self.sealer.seal(payload))
+    def put(self, payload: bytes) -> bytes:
+        """Put `payload`; returns its seal (b"" without a key)."""
+        sealed = None if self.sealer is None else self.sealer.seal(payload)
+        self.publisher.put(payload, attachment=sealed)
+        return sealed or b""
+
+
+class Batcher:
+    """Lockstep: what one sender has for the recorder, each message with its seal for its own key
+    (as put there, or made for it alone: `publisher`), put together as one Batch every `ticks`
+    ticks and when flushed (the run's end, its abort, a signal)."""
+
+    def __init__(self, node: Node, ticks: int = BATCH_TICKS) -> None:
+        self.node, self.ticks = node, ticks
+        self._out = node.publisher(BATCH)
+        self._messages: list[Sealed] = []
+        self._since = 0
+
+    def publisher(self, kind: str) -> Batched:
+        """A publisher of `kind` whose messages go only into the Batches."""
+        return Batched(self, kind, None if self.node.key is None else self.node.sealer(kind))
+
+    def add(self, kind: str, payload: bytes, seal: bytes) -> None:
+        self._messages.append(Sealed(kind=kind, payload=payload, seal=seal))
+
+    def tick(self) -> None:
+        """One tick's messages are in: the Batch goes once it holds `ticks` of them."""
+        self._since += 1
+        if self._since >= self.ticks:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._messages:
+            self._out.put(BATCH_CODEC.encode(Batch(messages=self._messages)))
+        self._messages, self._since = [], 0
+
+
+class Batched:
+    """A publisher of one kind whose messages go into a Batcher's next Batch."""
+
+    def __init__(self, batcher: Batcher, kind: str, sealer: Sealer | None) -> None:
+        self.batcher, self.kind, self.sealer = batcher, kind, sealer
+
+    def put(self, payload: bytes) -> bytes:
+        """Seal `payload` and keep it for the next Batch; returns its seal (b"" without a key)."""
+        sealed = b"" if self.sealer is None else self.sealer.seal(payload)
+        self.batcher.add(self.kind, payload, sealed)
+        return sealed
 
 
 class Node:
@@ -115,7 +166,7 @@ class Node:
         self.service = service
         self.run = run
         self.mode = mode
-        self.keys = data_keys(run)
+        self.keys = data_keys(run) | {BATCH: batch_key(run)}
         self._kind_of = {key: kind for kind, key in self.keys.items()}
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.peers: set[str] = set()
@@ -138,7 +189,7 @@ class Node:
         self._declared = [session.liveliness().declare_subscriber(tokens_of_run(run), self._on_token, history=True)]
         self._events = self.publisher("event")
         # Every node answers the handshake; a tool outside the experiment (no scenario) with `null`.
-        self._serve_scenario(scenario_key(run, service), b"null" if scenario is None else to_json(scenario))
+        self._serve(scenario_key(run, service), b"null" if scenario is None else to_json(scenario))
 
     # Callbacks: no Zenoh calls here, only the queue.
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -162,7 +213,7 @@ class Node:
         self._declared.append(self.session.declare_queryable(
             key_expr, lambda query: self.inbox.put((QUERY, query, key_expr))))
 
-    def _serve_scenario(self, key_expr: str, payload: bytes) -> None:
+    def _serve(self, key_expr: str, payload: bytes) -> None:
         """Answer every query on `key_expr` with `payload`, sealed by this node's token key with the
         query's nonce (its 8-byte payload; 0 without), from a thread of its own: two services that
         ask each other at once (each from its loop) must not wait for each other's loop."""
@@ -181,14 +232,43 @@ class Node:
         thread.start()
         self._answering.append(thread)
 
+    def offer_batched(self, kinds: Sequence[str]) -> None:
+        """Say, to whoever asks (the recorder, before it subscribes), that this service sends its
+        messages of `kinds` in Batches (each message of them, too, put on its own key or not)."""
+        self._serve(batched_key(self.run, self.service), json.dumps(list(kinds)).encode())
+
+    def batched_by(self, service: str, timeout: float = SCENARIO_TIMEOUT_S) -> frozenset[str]:
+        """The kinds the run's proven `service` sends in Batches, by its sealed answer; none if it
+        does not answer (a service of your own need not batch) or the answer proves nothing."""
+        key_expr, nonce = batched_key(self.run, service), new_nonce()
+        tokens = {token for token in self._proven if parse_token(token).service == service}
+        replies = self.session.get(key_expr, payload=nonce.to_bytes(COUNTER_BYTES, "big"), target=zenoh.QueryTarget.ALL,
+                                   consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
+        for reply in replies:  # from every queryable there: a stranger's cannot hide the service's
+            if reply.ok is None:
+                continue
+            payload = reply.ok.payload.to_bytes()
+            attachment = None if reply.ok.attachment is None else reply.ok.attachment.to_bytes()
+            origin = UNSIGNED if self.key is None else verify(self.key, key_expr, payload, attachment)
+            if origin is UNSIGNED or (origin is not None and origin.sender in tokens and origin.counter == nonce):
+                try:
+                    return frozenset(str(kind) for kind in json.loads(payload))
+                except (ValueError, TypeError):
+                    continue
+        return frozenset()
+
     def join_answering(self, timeout: float = 2.0) -> None:
         """Wait for the answering threads, once the session is closed: one still leaving Zenoh's
         recv while the interpreter finalises is killed inside Rust, which aborts the process."""
         for thread in self._answering:
             thread.join(timeout)
 
+    def sealer(self, kind: str) -> Sealer:
+        """What seals this service's messages of `kind` (a node with a key only)."""
+        return Sealer(self.key, self.keys[kind], self.service)
+
     def publisher(self, kind: str) -> Signed:
-        sealer = None if self.key is None else Sealer(self.key, self.keys[kind], self.service)
+        sealer = None if self.key is None else self.sealer(kind)
         return Signed(self.session.declare_publisher(self.keys[kind], **publisher_options(kind, self.mode)), sealer)
 
     def verify_query(self, query: zenoh.Query, channel: str) -> Origin | None:
@@ -327,9 +407,10 @@ class Node:
                 return f"the {service} of run {self.run} went away"
             time.sleep(0.005)
 
-    def _take(self, deadline: float | None) -> Received | None:
-        """The next data message before `deadline` (monotonic s; None: no limit), or None: either
-        the time is up, or a liveliness change or a query was handled, so the caller looks again."""
+    def _take(self, deadline: float | None) -> list[Received]:
+        """The data messages of the next arrival before `deadline` (monotonic s; None: no limit): one,
+        a Batch's, or none: the time is up, a replay was dropped, or a liveliness change or a query
+        was handled, so the caller looks again."""
         if self.stopping:
             raise Stopped()
         if self._retries:
@@ -338,21 +419,41 @@ class Node:
         try:
             item = self.inbox.get(timeout=left) if left > 0 else self.inbox.get_nowait()
         except queue.Empty:
-            return None
+            return []
         if item[0] == ALIVE:
             self._on_liveliness(item[1], item[2])
-            return None
+            return []
         if item[0] == PROOF:
             self._proof(*item[1:])
-            return None
+            return []
         if item[0] == UNPROVEN:
             self._unproven(item[1], item[2])
-            return None
+            return []
         if item[0] == QUERY:
             with item[1] as query:
                 self._handlers[item[2]](query)
-            return None
-        return item if self._admitted(item) else None
+            return []
+        return self._data(item)
+
+    def _data(self, item: Received) -> list[Received]:
+        """What of a data message reaches the service: nothing if it is a replay; an authentic
+        Batch's messages, each admitted on its own; else the message itself."""
+        if not self._admitted(item):
+            return []
+        if item[0] != BATCH or item[3] is None:
+            return [item]  # a forged Batch too: the service counts it, unopened
+        try:
+            batch = BATCH_CODEC.decode(item[1])
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            return [item]  # for the service to report
+        return [inner for inner in self._unbatched(batch, item[2]) if self._admitted(inner)]
+
+    def _unbatched(self, batch: Batch, received: int) -> list[Received]:
+        """A Batch's messages, at its arrival, each with the Origin its own seal proves for its own key
+        (or None)."""
+        verify = None if self._verifier is None else self._verifier.verify
+        return [(m.kind, m.payload, received,
+                 UNSIGNED if verify is None else verify(self.keys[m.kind], m.payload, m.seal)) for m in batch.messages]
 
     def _admitted(self, item: Received) -> bool:
         """Whether a data message reaches the service: a forgery does (the service counts it), a
@@ -372,22 +473,19 @@ class Node:
 
     def next(self, timeout: float | None = None) -> Received | None:
         """The next data message (oldest first), or None when none came within `timeout` s."""
-        if self._held:
-            return self._held.popleft()
         deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            item = self._take(deadline)
-            if item is not None:
-                return item
-            if deadline is not None and time.monotonic() >= deadline and self.inbox.empty():
+        while not self._held:
+            self._held.extend(self._take(deadline))
+            if not self._held and deadline is not None and time.monotonic() >= deadline and self.inbox.empty():
                 return None
+        return self._held.popleft()
 
     def received(self) -> list[Received]:
         """The data messages already in, oldest first, without waiting or looking at liveliness:
         what a service that is told to stop still owes its output."""
         arrived = [self.inbox.get_nowait() for _ in range(self.inbox.qsize())]
-        items = [*self._held, *(item for item in arrived
-                                if item[0] not in (ALIVE, QUERY, PROOF, UNPROVEN) and self._admitted(item))]
+        items = [*self._held, *(inner for item in arrived if item[0] not in (ALIVE, QUERY, PROOF, UNPROVEN)
+                                for inner in self._data(item))]
         self._held.clear()
         return items
 
@@ -402,9 +500,7 @@ class Node:
                 raise PeerError(f"no {' and no '.join(missing)} for run {self.run} within {timeout:g} s: " + (
                     refused or unseen_hint(self.session, self.zenoh_mode)
                     or "is it running, with the same --run and reachable endpoints?"))
-            item = self._take(deadline)
-            if item is not None:
-                self._held.append(item)
+            self._held.extend(self._take(deadline))
 
     def wait_gone(self, service: str, timeout: float) -> bool:
         """Wait until `service` has left (its work is done), dropping late data; False if it is

@@ -18,6 +18,7 @@ from ctm.apps.launch import Services, commands, free_port, run_distributed
 from ctm.runtime.log import read_log
 from ctm.runtime.runkey import read_key, write_key
 from ctm.runtime.transport import open_node, zenoh_config
+from loaded import LOADED, RATE_HZ
 from test_services import write_key_file
 
 RUN = "forged"
@@ -62,36 +63,37 @@ def test_key_files_round_trip_bound_to_their_run_and_bad_ones_are_named(tmp_path
         read_key(tmp_path / "missing.key", "r1")
 
 
-def realtime_run(tmp_path: Path, forger: bool) -> tuple[dict, int]:
-    """A 4 s realtime paper-2link, with a forger process on its network or without; its metrics and
-    how many Torques the forger sent."""
-    scenario = load_scenario("paper-2link", ["duration=4", "clock.mode=realtime"])
+def realtime_run(tmp_path: Path) -> tuple[dict, int]:
+    """A 4 s realtime paper-2link (at a rate a loaded machine holds) with a forger process on its
+    network; its metrics and how many Torques the forger sent."""
+    scenario = load_scenario("paper-2link", ["duration=4", "clock.mode=realtime", *LOADED])
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     attack = subprocess.Popen([sys.executable, str(TESTS / "forger.py"), endpoint, RUN], stdout=subprocess.PIPE,
-                              text=True) if forger else None
+                              text=True)
     try:
         result = as_dict(run_distributed(scenario, tmp_path, progress=False, run_id=RUN, endpoint=endpoint))
     finally:
-        if attack is not None:
-            attack.terminate()
-    return result, 0 if attack is None else int(attack.communicate(timeout=30)[0])
+        attack.terminate()
+    return result, int(attack.communicate(timeout=30)[0])
 
 
 @pytest.mark.processes
 @pytest.mark.realtime
-def test_a_forger_answering_every_state_at_1_khz_is_counted_and_never_applied(tmp_path: Path) -> None:
-    clean, _ = realtime_run(tmp_path / "clean", forger=False)
-    attacked, sent = realtime_run(tmp_path / "attacked", forger=True)
-    assert sent > 1000, "the forger answered States for at least a second of the run"
-    # The arm follows the controller as it does unattacked (50 N·m applied would throw it far off).
-    assert np.max(attacked["rms_tracking_error"]) <= 1.2 * np.max(clean["rms_tracking_error"])
+def test_a_forger_answering_every_state_is_counted_and_never_applied(tmp_path: Path) -> None:
+    attacked, sent = realtime_run(tmp_path)
+    steps = round(4 * RATE_HZ)
+    assert sent > RATE_HZ, "the forger answered States for at least a second of the run"
     log = read_log(Path(attacked["mcap"]))
-    assert log.complete and log.trace.ticks > 0.9 * log.trace.scenario.steps  # the forged end Event ended nothing
+    assert log.complete and log.trace.ticks > 0.9 * steps  # the forged end Event ended nothing
     end = next(e for e in log.events if e["kind"] == "end" and e["source"] == "plant")
-    assert end["detail"] != "forged" and end["seq"] == log.trace.scenario.steps
+    assert end["detail"] != "forged" and end["seq"] == steps
     # The forgeries the plant saw are counted (a loaded machine's links drop many on the way: 1369
-    # of 4000 arrived once); none was applied.
+    # of 4000 arrived once); none was applied: every torque applied as sent is the controller's
+    # Torque of the tick it names, and none is the forger's 50 N·m.
     assert 0 < end["counts"]["forged"] <= sent
+    sent_by_controller = dict(zip(log.trace.seq.tolist(), log.trace.tau.tolist()))
+    as_sent = [s for s in log.states if s.applied_as == "command" and s.applied_seq in sent_by_controller]
+    assert as_sent and all(s.applied == sent_by_controller[s.applied_seq] for s in as_sent)
     assert np.all(np.abs(log.trace.tau_applied) < 50.0)
     recorder = " ".join(e["detail"] for e in log.events if e["source"] == "recorder" and e["kind"] == "forged")
     assert "torque" in recorder and "event" in recorder  # the log tells them from the run's own

@@ -5,8 +5,10 @@ core beside it (`--hogs`, default one per core). In each round the controller is
 (the watchdog trips), then `ctm arm RUN --key-file …` is started, and the time from its start to
 its exit with "re-armed at tick K" is measured, next to the start of a bare `python -c pass` in the
 same round (the baseline: what no command can beat). Prints each round and the median.
+`--prefix` starts both under a command of the operator's, e.g. `chrt -f 10` (SCHED_FIFO 10: ahead
+of the busy loops, behind the plant's and controller's 20).
 
-    python benchmarks/arm.py [--rounds 5] [--hogs N]
+    python benchmarks/arm.py [--rounds 5] [--hogs N] [--prefix "chrt -f 10"]
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing
 import os
+import shlex
 import signal
 import statistics
 import subprocess
@@ -44,7 +47,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--hogs", type=int, default=os.cpu_count() or 2)
+    parser.add_argument("--prefix", default="", help="a command both are started under, e.g. 'chrt -f 10'")
     args = parser.parse_args()
+    prefix = shlex.split(args.prefix)
     scenario = load_scenario("paper-2link", [f"duration={10 + 4 * args.rounds}", "clock.mode=realtime",
                                              "gateway.watchdog_misses=200", "gateway.watchdog_timeout=0.2"])
     hogs = [multiprocessing.Process(target=hog, daemon=True) for _ in range(args.hogs)]
@@ -54,7 +59,7 @@ def main() -> None:
         spec.write_bytes(to_json(scenario))
         write_key(key, RUN)
         services = Services(commands(spec, RUN, root / f"{RUN}.mcap", endpoint, 30.0, key), root)
-        arm = [sys.executable, "-m", "ctm.entry", "arm", RUN, "--key-file", str(key), "--connect", endpoint]
+        arm = [*prefix, sys.executable, "-m", "ctm.entry", "arm", RUN, "--key-file", str(key), "--connect", endpoint]
         try:
             while services.tick < 2000:
                 time.sleep(0.05)
@@ -66,7 +71,7 @@ def main() -> None:
                 time.sleep(0.5)
                 services.procs["controller"].send_signal(signal.SIGCONT)
                 time.sleep(0.5)
-                baseline, _ = timed([sys.executable, "-c", "pass"])
+                baseline, _ = timed([*prefix, sys.executable, "-c", "pass"])
                 took, done = timed(arm)
                 figures.append((took, baseline))
                 print(f"round {round_}: ctm arm {took * 1e3:.0f} ms ({done.stdout.strip() or done.stderr.strip()}), "
@@ -75,7 +80,8 @@ def main() -> None:
             took = statistics.median(f[0] for f in figures)
             baseline = statistics.median(f[1] for f in figures)
             print(f"median: ctm arm {took * 1e3:.0f} ms, python -c pass {baseline * 1e3:.0f} ms, "
-                  f"ratio {took / baseline:.1f}, with {args.hogs} busy loops on {os.cpu_count()} cores at 1 kHz")
+                  f"ratio {took / baseline:.1f}, with {args.hogs} busy loops on {os.cpu_count()} cores at 1 kHz"
+                  + (f", both under {args.prefix}" if prefix else ""))
         finally:
             for h in hogs:
                 h.terminate()

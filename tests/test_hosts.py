@@ -11,7 +11,6 @@ import os
 import secrets
 import shutil
 import subprocess
-import time
 import sys
 from contextlib import contextmanager
 from pathlib import Path
@@ -52,18 +51,15 @@ def two_hosts() -> Iterator[tuple[Host, Host]]:
             subprocess.run(["ip", "netns", "del", host.netns], capture_output=True)
 
 
-def throttle(host: Host, rate: str, attempts: int = 5) -> None:
-    """A token-bucket limit on what `host` sends over the link. The kernel refused it once on CI, just
-    after the link came up, and took it at once by hand: asked again a moment later, and its answer
-    shown if it never takes it."""
-    command = ["ip", "netns", "exec", host.netns, "tc", "qdisc", "replace", "dev", host.device, "root", "tbf",
-               "rate", rate, "burst", "4kb", "latency", "100ms"]
-    for _ in range(attempts):
-        done = subprocess.run(command, capture_output=True, text=True)
-        if done.returncode == 0:
-            return
-        time.sleep(0.5)
-    pytest.fail(f"{' '.join(command)}: {done.stderr.strip() or done.returncode}")
+def throttle(host: Host, rate: str) -> None:
+    """A token-bucket limit on what `host` sends over the link. `tc` is looked for in the sbin folders
+    too, which a PATH may leave out (Debian has `ip` in /usr/bin, `tc` only in /usr/sbin)."""
+    tc = shutil.which("tc", path=f"{os.environ.get('PATH', '')}:/usr/sbin:/sbin")
+    if tc is None:
+        pytest.skip("needs tc (iproute2's traffic control) to throttle the link")
+    done = subprocess.run(["ip", "netns", "exec", host.netns, tc, "qdisc", "add", "dev", host.device, "root", "tbf",
+                           "rate", rate, "burst", "4kb", "latency", "100ms"], capture_output=True, text=True)
+    assert done.returncode == 0, f"tc refused the token bucket: {done.stderr.strip()}"
 
 
 def spread_run(tmp_path: Path, scenario, run: str, link_rate: str | None = None) -> tuple[dict[str, int], Path, str]:

@@ -41,6 +41,7 @@ from ctm.apps.placement import Fleet
 from ctm.runtime.log import read_log
 from ctm.runtime.runkey import write_fleet_key
 from ctm.runtime.transport import zenoh_config
+from loaded import LOADED
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 AGENTS = ("a", "b", "c")
@@ -297,8 +298,11 @@ def test_a_drive_known_only_where_the_plant_runs_is_checked_there_and_its_failur
     drive = agent("rig", endpoint, root, cwd=tests, extra=["--allow-drive", "toy_drives:Faulty"])
     try:
         wait_for_agents(endpoint, ["rig"])
-        out = subprocess.run([*placed_run(endpoint, tmp_path, "plant=rig", "duration=5", "plant.drive=toy_drives:Faulty"),
-                              "--mode", "realtime"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+        # At a rate a loaded machine holds, with a patient watchdog: the failure, not a watchdog trip
+        # before it (as at 1 kHz on CI's machine once), is what the run must end on.
+        out = subprocess.run([*placed_run(endpoint, tmp_path, "plant=rig", "duration=5", "plant.drive=toy_drives:Faulty",
+                                          *LOADED), "--mode", "realtime"],
+                             capture_output=True, text=True, timeout=300, cwd=tmp_path)
     finally:
         terminate([drive])
     result = json.loads(out.stdout)

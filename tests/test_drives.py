@@ -133,7 +133,9 @@ def test_a_plant_whose_drive_has_other_joints_refuses_before_tick_0(tmp_path: Pa
 @pytest.mark.realtime
 @pytest.mark.processes
 def test_a_drive_that_raises_aborts_the_run_naming_the_drive_and_the_method(tmp_path: Path) -> None:
-    out = ctm("run", "paper-2link", "--mode", "realtime", "--set", "duration=2", "--drive", "toy_drives:Faulty",
+    # At a rate a loaded machine holds, with a patient watchdog: the drive's failure, not a watchdog
+    # trip before it (as at 1 kHz on a fresh clone's run once), is what the run must end on.
+    out = ctm("run", "paper-2link", "--mode", "realtime", *sets("duration=2", *LOADED), "--drive", "toy_drives:Faulty",
               "--out", str(tmp_path))
     # The log is there and says the run was aborted, and why: the drive, the method and the error.
     assert out.returncode == 3 and "outcome: aborted" in out.stdout

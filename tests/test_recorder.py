@@ -85,7 +85,12 @@ def test_batched_ticks_are_logged_whole_in_order_and_a_forged_or_replayed_messag
                 batches = injector.publisher("batch")
                 batches.put(b"\xc1 not a batch")
                 forged = Sealed(kind="telemetry", payload=telemetries._messages[-1].payload, seal=b"\x00" * 40)
-                batches.put(BATCH_CODEC.encode(Batch(messages=[forged, taken])))
+                injected = BATCH_CODEC.encode(Batch(messages=[forged, taken]))
+                batches.put(injected)
+        # The injector is another session: its Batch may come after the run's last tick, when the
+        # recorder would have finished. Once the stranger beside the recorder has it, so has the recorder.
+        while captured.get(timeout=10.0) != injected:
+            pass
         truths.flush(), telemetries.flush()
         plant.event(ticks * 1e-3, "end", f"{ticks} ticks", ticks)
         writer = LogWriter(tmp_path / "batched.mcap", load_scenario("paper-2link"), run, flush_every=100)

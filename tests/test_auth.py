@@ -19,7 +19,7 @@ from ctm.runtime.log import read_log
 from ctm.runtime.runkey import read_key, write_key
 from ctm.runtime.transport import open_node, zenoh_config
 from loaded import LOADED, RATE_HZ
-from test_services import write_key_file
+from test_services import plant_and_recorder, write_key_file
 
 RUN = "forged"
 TESTS = Path(__file__).resolve().parent
@@ -128,11 +128,7 @@ def test_a_controller_whose_torques_all_fail_their_seal_is_named_and_the_log_say
     controller written elsewhere, sealing wrongly): the plant aborts the run within a second naming
     the key, and `ctm evaluate` of the log gives that outcome."""
     scenario = load_scenario("paper-2link", ["duration=5"])
-    spec, endpoint, mcap = tmp_path / "scenario.json", f"tcp/127.0.0.1:{free_port()}", tmp_path / "run.mcap"
-    spec.write_bytes(to_json(scenario))
-    key_file = write_key_file(tmp_path, RUN)
-    argv = commands(spec, RUN, mcap, endpoint, 30.0, key_file)
-    services = Services({name: argv[name] for name in ("plant", "recorder")}, tmp_path)
+    services, endpoint, mcap, key_file = plant_and_recorder(tmp_path, scenario, RUN, 30.0)
     wrong = Sealer(new_key(), f"ctm/{RUN}/torque", "controller")
     try:
         with open_node("controller", RUN, "lockstep", zenoh_config(connect=[endpoint], env={}),

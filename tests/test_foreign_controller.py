@@ -11,10 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from ctm.common.scenario import load_scenario, to_json
-from ctm.apps.launch import Services, commands, free_port
+from ctm.common.scenario import load_scenario
 from ctm.runtime.log import read_log
-from test_services import write_key_file
+from test_services import plant_and_recorder
 
 FOREIGN = Path(__file__).resolve().parent / "foreign_controller.py"
 RUN = "foreign"
@@ -23,11 +22,7 @@ RUN = "foreign"
 @pytest.mark.processes
 def test_a_controller_written_from_the_docs_alone_runs_with_ctms_plant_and_recorder(tmp_path: Path) -> None:
     scenario = load_scenario("paper-2link", ["duration=2"])
-    spec, endpoint, mcap = tmp_path / "scenario.json", f"tcp/127.0.0.1:{free_port()}", tmp_path / "run.mcap"
-    spec.write_bytes(to_json(scenario))
-    key_file = write_key_file(tmp_path, RUN)
-    argv = commands(spec, RUN, mcap, endpoint, 60.0, key_file)
-    services = Services({name: argv[name] for name in ("plant", "recorder")}, tmp_path)
+    services, endpoint, mcap, key_file = plant_and_recorder(tmp_path, scenario, RUN, 60.0)
     try:
         foreign = subprocess.run([sys.executable, str(FOREIGN), "--connect", endpoint, "--key-file", str(key_file)],
                                  capture_output=True, text=True, timeout=300)

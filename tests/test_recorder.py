@@ -79,8 +79,9 @@ def test_batched_ticks_are_logged_whole_in_order_and_a_forged_or_replayed_messag
             truth.put(CODECS["truth"].encode(Truth(seq=seq, t=t, q=q, dq=q, tau_d=q, tau_applied=q)))
             truths.tick()
             if seq == 60:  # the plant's first Batch has gone: take its first Truth out of it
-                while (taken := BATCH_CODEC.decode(captured.get(timeout=10.0)).messages[0]).kind != "truth":
-                    pass  # the controller's first Batch (its Telemetry)
+                taken = BATCH_CODEC.decode(captured.get(timeout=10.0)).messages[0]
+                while taken.kind != "truth":  # the controller's first Batch leads with its Telemetry
+                    taken = BATCH_CODEC.decode(captured.get(timeout=10.0)).messages[0]
                 stranger.put(f"ctm/{run}/truth", taken.payload, attachment=taken.seal)
                 batches = injector.publisher("batch")
                 batches.put(b"\xc1 not a batch")
@@ -89,8 +90,9 @@ def test_batched_ticks_are_logged_whole_in_order_and_a_forged_or_replayed_messag
                 batches.put(injected)
         # The injector is another session: its Batch may come after the run's last tick, when the
         # recorder would have finished. Once the stranger beside the recorder has it, so has the recorder.
-        while captured.get(timeout=10.0) != injected:
-            pass
+        arrived = captured.get(timeout=10.0)
+        while arrived != injected:
+            arrived = captured.get(timeout=10.0)
         truths.flush(), telemetries.flush()
         plant.event(ticks * 1e-3, "end", f"{ticks} ticks", ticks)
         writer = LogWriter(tmp_path / "batched.mcap", load_scenario("paper-2link"), run, flush_every=100)

@@ -32,7 +32,7 @@ from ctm.common.loop import ControllerSide
 from ctm.common.metrics import evaluate
 from ctm.common.result import RunResult
 from ctm.common.robots import load_robot
-from ctm.common.scenario import ScenarioError, from_json, load_scenario, to_json
+from ctm.common.scenario import Scenario, ScenarioError, from_json, load_scenario, to_json
 from ctm.common.setup import gateway_of
 from ctm.apps.launch import LaunchError, Services, commands, free_port, run_distributed
 from ctm.runtime.log import read_log
@@ -129,6 +129,16 @@ def write_key_file(folder: Path, run: str) -> Path:
     """A key of run `run` for services started by hand, as `ctm key` makes one."""
     write_key(folder / "run.key", run)
     return folder / "run.key"
+
+
+def plant_and_recorder(folder: Path, scenario: Scenario, run: str, peer_timeout: float) -> tuple[Services, str, Path, Path]:
+    """ctm's plant and recorder of `scenario` started by hand, for a controller of a test's own: the
+    services, the plant's endpoint, the log's path and the run's key file."""
+    spec, endpoint, mcap = folder / "scenario.json", f"tcp/127.0.0.1:{free_port()}", folder / "run.mcap"
+    spec.write_bytes(to_json(scenario))
+    key_file = write_key_file(folder, run)
+    argv = commands(spec, run, mcap, endpoint, peer_timeout, key_file)
+    return Services({name: argv[name] for name in ("plant", "recorder")}, folder), endpoint, mcap, key_file
 
 
 @pytest.mark.processes

@@ -159,7 +159,7 @@ def test_a_router_killed_mid_run_is_called_the_link_in_the_log_and_the_services_
                 for name in ("plant", "controller", "recorder")}
     try:
         for line in services["plant"].stdout:  # the run is under way
-            if line.startswith("progress") and int(line.split()[1]) > 300:
+            if line.startswith("progress") and int(line.split()[1]) > 400:
                 break
         router.send_signal(signal.SIGKILL)
         codes = {name: proc.wait(timeout=60) for name, proc in services.items()}
@@ -171,7 +171,9 @@ def test_a_router_killed_mid_run_is_called_the_link_in_the_log_and_the_services_
     assert codes["plant"] == 1 and "lost every Zenoh link" in errors["plant"], errors
     assert codes["recorder"] == 1 and "lost every Zenoh link" in errors["recorder"], errors
     log = read_log(mcap)
-    assert log.complete and log.trace.ticks > 300
+    # Lockstep sends the recorder its ticks in Batches of 50: those put before tick 400 are in, bar the
+    # last one or two, which may have been on the link as it went.
+    assert log.complete and log.trace.ticks >= 300
     noted = [e for e in log.events if e["source"] == "recorder" and e["kind"] == "aborted"]
     assert noted and "lost every Zenoh link" in noted[0]["detail"]
     evaluated = ctm("evaluate", str(mcap), "--json")

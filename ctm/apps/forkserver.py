@@ -13,10 +13,12 @@ of its own: there, each service is a fresh `python -m ctm.services.serve` proces
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.connection
 import os
 import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 # ctm.cli too: a forked child imports the launcher's main module again (multiprocessing's rule), the
@@ -42,6 +44,13 @@ def serve(args: list[str], stdout: Path, stderr: Path) -> None:
     app(args=args, prog_name="ctm serve")
 
 
+# multiprocessing reads a forkserver child's exit status off its sentinel once; a second thread reading
+# at the same moment (the launcher's progress reader, its supervisor, `Process.start()`, which polls
+# every child) meets the end of the pipe, which it takes for exit code 255: a run that ended well
+# reported its plant as failed with "exited with 0".
+EXIT_READ = threading.Lock()
+
+
 class Service:
     """One service process, with the part of subprocess.Popen's interface the launcher and its
     tests use (pid, poll, wait, returncode, send_signal, terminate, kill)."""
@@ -56,23 +65,28 @@ class Service:
             return
         self._popen = None
         self._process = context().Process(target=serve, args=(args, stdout, stderr), name=f"ctm serve {args[0]}")
-        self._process.start()
+        with EXIT_READ:  # start() polls the other children
+            self._process.start()
         self.pid = self._process.pid
 
     @property
     def returncode(self) -> int | None:
-        return self._popen.poll() if self._popen is not None else self._process.exitcode
+        return self.poll()
 
     def poll(self) -> int | None:
-        return self.returncode
+        if self._popen is not None:
+            return self._popen.poll()
+        with EXIT_READ:
+            return self._process.exitcode
 
     def wait(self, timeout: float | None = None) -> int:
         if self._popen is not None:
             return self._popen.wait(timeout)
-        self._process.join(timeout)
-        if self._process.exitcode is None:
+        multiprocessing.connection.wait([self._process.sentinel], timeout)
+        code = self.poll()
+        if code is None:
             raise subprocess.TimeoutExpired(f"ctm serve {self.pid}", timeout)
-        return self._process.exitcode
+        return code
 
     def send_signal(self, signum: int) -> None:
         if self.returncode is None:

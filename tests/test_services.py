@@ -6,6 +6,7 @@ the runs are short and the assertions per run many.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
@@ -15,7 +16,7 @@ import sys
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+from contextlib import contextmanager, redirect_stderr, redirect_stdout
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -26,6 +27,7 @@ import zenoh
 
 from ctm.common.auth import seal, verify
 from ctm.common.keys import rearm_key, scenario_key
+from ctm.apps.arm import parser as arm_parser, rearm
 from ctm.apps.inproc import run_inproc
 from ctm.common.messages import CODECS, Torque
 from ctm.common.loop import ControllerSide
@@ -376,38 +378,44 @@ def test_ctm_arm_asks_until_the_plant_is_known_and_takes_only_its_sealed_answer(
     assert other.returncode == 2 and "is the key of run other, not of run late" in other.stderr
 
 
+def arm_here(*argv: str) -> tuple[int, str, str]:
+    """`ctm arm ARGV`'s request in this process, at normal priority: its exit code, stdout and stderr."""
+    out, err = io.StringIO(), io.StringIO()
+    with redirect_stdout(out), redirect_stderr(err):
+        code = rearm(arm_parser().parse_args(list(argv)))
+    return code, out.getvalue(), err.getvalue()
+
+
 @pytest.mark.processes
 @pytest.mark.realtime
 def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state_and_the_controller_resumes_bumpless(
         tmp_path: Path) -> None:
-    # 25 s outlast three `ctm arm` calls (~3.5 s each with both cores hogged, ~2 s idle; with the
-    # suite beside two busy loops 20 s at 1 kHz ran out before the third), at the rate of
-    # tests/loaded.py; a 0.2 s watchdog is tripped by the 0.5 s stop, never by this busy machine's
-    # ordinary streaks of misses.
+    # 25 s at the rate of tests/loaded.py outlast three `ctm arm` requests, made here in the test's
+    # process: as processes, each spent seconds starting Python on a loaded machine (three took more
+    # than the run's 25 s beside three other test workers). A 0.2 s watchdog is tripped by the 0.5 s
+    # stop, never by this busy machine's ordinary streaks of misses.
     scenario = load_scenario("paper-2link", ["duration=25", "clock.mode=realtime", f"clock.rate={RATE_HZ:g}",
                                              *PATIENT_WATCHDOG])
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     # A timeout longer than the run's: an answer ends the wait at once, and there must be one.
-    arm = [sys.executable, "-m", "ctm.cli", "arm", "rearmed", "--connect", endpoint, "--timeout", "20",
-           "--key-file", str(tmp_path / "run.key")]
+    arm = ["rearmed", "--connect", endpoint, "--timeout", "20", "--key-file", str(tmp_path / "run.key")]
     with started_run(tmp_path, "rearmed", scenario, round(2.5 * RATE_HZ), endpoint) as (services, mcap):
         policies = {name: os.sched_getscheduler(proc.pid) for name, proc in services.procs.items()}
-        nothing = subprocess.run(arm, capture_output=True, text=True, timeout=60)
-        assert nothing.returncode == 1 and "not in the safe state" in nothing.stderr
+        code, _, said = arm_here(*arm)
+        assert code == 1 and "not in the safe state" in said
         stopped_at = services.tick  # the reference has settled (its quintic lasts 2 s)
         stop_controller_for(services, 0.5)
         # A stranger with a key of its own (made for this run id) is refused; the plant stays safe.
-        forged = [*arm[:-1], str(write_key_file(tmp_path / "stranger", "rearmed"))]
-        refused = subprocess.run(forged, capture_output=True, text=True, timeout=60)
-        assert refused.returncode == 1 and "none sealed with the key in" in refused.stderr, refused.stderr
-        armed = subprocess.run(arm, capture_output=True, text=True, timeout=60)
-        assert armed.returncode == 0 and "re-armed at tick" in armed.stdout, armed.stderr
+        code, _, said = arm_here(*arm[:-1], str(write_key_file(tmp_path / "stranger", "rearmed")))
+        assert code == 1 and "none sealed with the key in" in said, said
+        code, armed, said = arm_here(*arm)
+        assert code == 0 and "re-armed at tick" in armed, said
         assert_all_end_cleanly(services)
     log = read_log(mcap)
     kinds = [e["kind"] for e in log.events if e["source"] == "plant"]
     assert kinds.index("watchdog") < kinds.index("refused") < kinds.index("rearmed")
     rearmed_event = next(e for e in log.events if e["kind"] == "rearmed")
-    said = armed.stdout.split(": ", 1)[1].strip()  # "re-armed at tick K": the tick of the Event
+    said = armed.split(": ", 1)[1].strip()  # "re-armed at tick K": the tick of the Event
     assert rearmed_event["detail"].startswith(f"{said}, asked by ") and "(ctm arm, pid" in rearmed_event["detail"]
     # Back under control: from the next tick on, each Torque that arrives in time (its round trip
     # was measured) is applied, held by one tick, through the gateway's torque and rate clamps,

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
-from scipy import linalg, optimize, signal
+from scipy import linalg
 
 from ctm.common.robots import Robot
 
@@ -204,20 +204,29 @@ def zero_phase(samples: Samples, period: float, cutoff: float = CUTOFF, stride: 
         raise IdentificationError(f"the filter's cut-off {cutoff:g} Hz must be below the log's Nyquist frequency "
                                   f"{0.5 / period:g} Hz")
     sos = _low_pass(period, cutoff)
-    q = signal.sosfiltfilt(sos, samples.q, axis=0)
+    q = _zero_phase(sos, samples.q)
     dq = np.gradient(q, period, axis=0)
     keep = slice(edge, -edge, stride)
     return Filtered(q[keep], dq[keep], np.gradient(dq, period, axis=0)[keep],
-                    signal.sosfiltfilt(sos, samples.tau, axis=0)[keep])
+                    _zero_phase(sos, samples.tau)[keep])
 
 
 def _low_pass(period: float, cutoff: float) -> np.ndarray:
+    from scipy import signal  # here, not above: importing it (and scipy.stats) costs every `ctm` command 0.7 s
+
     return signal.butter(ORDER, cutoff, fs=1.0 / period, output="sos")
+
+
+def _zero_phase(sos: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """`x` filtered forwards and backwards along its time axis (the first)."""
+    from scipy import signal
+
+    return signal.sosfiltfilt(sos, x, axis=0)
 
 
 def zero_phase_velocity(q: np.ndarray, period: float, cutoff: float = CUTOFF) -> np.ndarray:
     """q̇ of measured positions, offline: the zero-phase low-pass, then central differences."""
-    return np.gradient(signal.sosfiltfilt(_low_pass(period, cutoff), q, axis=0), period, axis=0)
+    return np.gradient(_zero_phase(_low_pass(period, cutoff), q), period, axis=0)
 
 
 @dataclass(frozen=True)
@@ -386,6 +395,8 @@ def consistent_parameters(base: BaseParameters, theta: np.ndarray, std: np.ndarr
     def jacobian(x: np.ndarray) -> np.ndarray:
         dp = linalg.block_diag(*_rigid(x.reshape(dof, BODY))[1])
         return np.vstack([weighted @ dp, prior[:, None] * dp])
+
+    from scipy import optimize  # here, as scipy.signal below: it costs every `ctm` command's start 0.5 s
 
     start = np.concatenate([_to_log_cholesky(b) for b in bodies])
     # A body the data puts on the boundary of validity (flat) drives a log-diagonal towards −∞, without end:

@@ -1,7 +1,9 @@
 """Scenarios: built-ins, overrides, and errors that name the field."""
 
+import re
 import subprocess
 import sys
+import warnings
 
 import pytest
 
@@ -59,6 +61,18 @@ def test_unstable_gains_are_refused_with_the_joint_and_figure():
     with pytest.raises(ScenarioError, match=r"joint 1: sampled closed loop at 1000 Hz, delay 1, has spectral radius 1\.09"):
         controller_of(scenario)
     controller_of(load_scenario("paper-2link", ["control.wc=500", "clock.delay=1", "control.allow_unstable=true"]))
+
+
+@pytest.mark.parametrize("gain, says", [
+    ("control.wc=1e200", "control.wc: 1e+200 gives kp = inf"),
+    ("control.wc=1e120", "has spectral radius 5e+233 ≥ 1"),
+    ("control.wo=1e150", "A_L has an eigenvalue with real part 0 ≥ 0"),
+])
+def test_a_huge_gain_is_named_without_a_numerical_warning(gain: str, says: str) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an overflow on the way is the answer, not something to print
+        with pytest.raises(ScenarioError, match=re.escape(says)):
+            controller_of(load_scenario("paper-2link", [gain]))
 
 
 def test_cli_refuses_unstable_gains_unless_told_to_run_them():

@@ -47,7 +47,8 @@ class Gains:
     @classmethod
     def from_bandwidths(cls, wc: np.ndarray, wo: np.ndarray, lpsi: np.ndarray, **extra) -> Gains:
         wc, wo = np.asarray(wc, float), np.asarray(wo, float)
-        return cls(kp=wc**2, kv=2 * wc, lp=2 * wo, lv=wo**2, lpsi=np.asarray(lpsi, float), **extra)
+        with np.errstate(over="ignore"):  # ω² of a huge ω: setup.gains_of names the infinite gain
+            return cls(kp=wc**2, kv=2 * wc, lp=2 * wo, lv=wo**2, lpsi=np.asarray(lpsi, float), **extra)
 
     @property
     def dof(self) -> int:

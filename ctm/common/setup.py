@@ -72,8 +72,11 @@ def gains_of(scenario: Scenario, dof: int) -> Gains:
 
 def stability_of(scenario: Scenario, dof: int) -> StabilityReport:
     gains = gains_of(scenario, dof)
-    estimate = make_estimate(scenario.control.method, gains, scenario.period, scenario.control.discretisation)
-    return check(scenario.control.method, estimate, gains, scenario.period, scenario.delay)
+    # Huge gains overflow the poles' exponentials and the Routh bounds: inf there is the report's
+    # answer (unstable, or beyond the bound), which it names, not something to warn about.
+    with np.errstate(over="ignore"):
+        estimate = make_estimate(scenario.control.method, gains, scenario.period, scenario.control.discretisation)
+        return check(scenario.control.method, estimate, gains, scenario.period, scenario.delay)
 
 
 def require_stable(scenario: Scenario, dof: int) -> StabilityReport:

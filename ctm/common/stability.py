@@ -95,8 +95,9 @@ class StabilityReport:
                     lines.append(f"joint {j + 1}: {name} has an eigenvalue with real part {worst:.4g} ≥ 0")
         for j, rho in enumerate(self.spectral_radius):
             if rho >= 1.0:
+                radius = f"{rho:.6f}" if rho < 1e6 else f"{rho:.3g}"  # 1.000001 against 1, or 5e+233
                 lines.append(f"joint {j + 1}: sampled closed loop at {self.rate:g} Hz, delay {self.delay}, "
-                             f"has spectral radius {rho:.6f} ≥ 1")
+                             f"has spectral radius {radius} ≥ 1")
         return lines
 
     @property

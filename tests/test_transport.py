@@ -177,10 +177,15 @@ def test_a_strangers_tokens_never_count_and_their_going_ends_nothing() -> None:
     with ExitStack() as stack:
         plant, controller, endpoint = pair(stack, "t-stranger")
         stranger = stack.enter_context(zenoh.open(zenoh_config(connect=[endpoint], env={})))
+        deadline = time.monotonic() + 10.0  # linked, so that the token is seen well inside the wait below
+        while str(stranger.info.zid()) not in {str(zid) for zid in plant.session.info.peers_zid()}:
+            assert time.monotonic() < deadline, "the stranger's session never linked to the plant"
+            time.sleep(0.01)
         fake = stranger.liveliness().declare_token(token_key("controller", "t-stranger", "none", "0123456789ab"))
-        with pytest.raises(PeerError, match="no controller for run t-stranger within 2 s: a controller's token was "
+        # The wait outlasts the handshake's retries (about a second) on a loaded machine too.
+        with pytest.raises(PeerError, match="no controller for run t-stranger within 5 s: a controller's token was "
                                             "ignored: its holder did not answer the handshake"):
-            plant.wait_for(["controller"], 2.0)
+            plant.wait_for(["controller"], 5.0)
         controller.announce()
         plant.wait_for(["controller"], 5.0)
         plant.required = frozenset({"controller"})

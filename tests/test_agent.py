@@ -41,7 +41,7 @@ from ctm.apps.placement import Fleet
 from ctm.runtime.log import read_log
 from ctm.runtime.runkey import write_fleet_key
 from ctm.runtime.transport import zenoh_config
-from loaded import LOADED
+from loaded import LOADED, RATE_HZ, sets
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 AGENTS = ("a", "b", "c")
@@ -241,14 +241,15 @@ def test_an_agent_refuses_malformed_or_unfit_requests_saying_why_and_lives_on(ne
 def test_ctm_bench_on_agents_measures_the_deployments_loop_and_each_services_memory_there(network) -> None:
     endpoint, _ = network
     run = subprocess.run([*CTM, "bench", "--scenario", "paper-2link", "--seconds", "1", "--json", "--on",
-                          "plant=a,controller=b,recorder=c", "--connect", endpoint], capture_output=True, text=True,
-                         timeout=300)
+                          "plant=a,controller=b,recorder=c", "--connect", endpoint, *sets(*LOADED)],
+                         capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     loop = json.loads(run.stdout)["loop"]
     assert loop["placement"] == {"plant": "a", "controller": "b", "recorder": "c"}
     # The figures are the machine's (two cores, shared): what must hold is that the placed loop ran to
     # its end, counted what it missed, and came with its baseline and each service's memory.
-    assert loop["steps"] == 1000 and loop["outcome"] != "aborted" and 0 <= loop["gateway"]["missed"] <= 1000
+    steps = round(RATE_HZ)  # at the rate of tests/loaded.py: at 1 kHz, beside two busy loops, it stopped at tick 63
+    assert loop["steps"] == steps and loop["outcome"] != "aborted" and 0 <= loop["gateway"]["missed"] <= steps
     assert set(loop["rss_mb"]) == {"plant", "controller", "recorder"} and all(mb > 10 for mb in loop["rss_mb"].values())
     assert loop["rtt_us"]["p50"] > 0 and loop["baseline_rtt_us"]["p50"] > 0 and "misses" in loop["verdict"]
 

@@ -38,6 +38,7 @@ from ctm.common.scenario import Scenario, ScenarioError, from_json, load_scenari
 from ctm.common.setup import gateway_of
 from ctm.apps.launch import LaunchError, Services, commands, free_port, run_distributed
 from ctm.runtime.log import read_log
+from ctm.services.recorder.service import NICENESS
 from ctm.runtime.runkey import read_key, write_key
 from ctm.runtime.transport import BATCH_TICKS, open_node, zenoh_config
 from loaded import RATE_HZ
@@ -401,6 +402,8 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state_and_the_controlle
     arm = ["rearmed", "--connect", endpoint, "--timeout", "20", "--key-file", str(tmp_path / "run.key")]
     with started_run(tmp_path, "rearmed", scenario, round(2.5 * RATE_HZ), endpoint) as (services, mcap):
         policies = {name: os.sched_getscheduler(proc.pid) for name, proc in services.procs.items()}
+        recorder = services.procs["recorder"].pid
+        niceness = {int(tid): os.getpriority(os.PRIO_PROCESS, int(tid)) for tid in os.listdir(f"/proc/{recorder}/task")}
         code, _, said = arm_here(*arm)
         assert code == 1 and "not in the safe state" in said
         stopped_at = services.tick  # the reference has settled (its quintic lasts 2 s)
@@ -457,6 +460,8 @@ def test_ctm_arm_takes_a_tripped_gateway_out_of_the_safe_state_and_the_controlle
     # As root, the loop's two ends ran under SCHED_FIFO; the recorder, niced, at normal priority.
     if os.geteuid() == 0:
         assert policies == {"plant": os.SCHED_FIFO, "controller": os.SCHED_FIFO, "recorder": os.SCHED_OTHER}
+    # The recorder's own loop yields to them; Zenoh's runtime in it does not, so its links' leases hold.
+    assert niceness[recorder] == NICENESS and 0 in niceness.values(), niceness
 
 
 @pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"), reason="needs root and setpriv")

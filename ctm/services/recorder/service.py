@@ -235,11 +235,15 @@ def subscribe(node: Node, peer_timeout: float) -> None:
 def main(scenario: Scenario, config: zenoh.Config, run: str, out: Path, key: bytes, peer_timeout: float = 10.0,
          live_port: int | None = None) -> None:
     """Record one run into `out` (an .mcap path); with `live_port`, serve it to Foxglove as it goes."""
-    if scenario.clock.mode == "realtime":  # in lockstep it paces the loop (its links block when it lags): no nice
-        os.nice(NICENESS)
-    live = None if live_port is None else LiveView(live_port)
+    live = None
     try:
         with open_node("recorder", run, scenario.clock.mode, config, key, scenario) as node:
+            if scenario.clock.mode == "realtime":  # in lockstep it paces the loop (its links block when it lags): no nice
+                # This thread and those it starts from now on; not Zenoh's runtime, started with the
+                # session: niced with the rest, on two saturated cores it starved past its links'
+                # 1 s lease, and the recorder "lost every Zenoh link" mid-run.
+                os.nice(NICENESS)
+            live = None if live_port is None else LiveView(live_port)
             subscribe(node, peer_timeout)
             node.required = frozenset({"plant"})
             writer = LogWriter(out, scenario, run, views=Views(scenario))

@@ -17,6 +17,7 @@ from ctm.common.messages import BATCH_CODEC, CODECS, TICK_KINDS, Batch, Sealed, 
 from ctm.common.scenario import load_scenario
 from ctm.runtime.log import LogWriter
 from ctm.runtime.transport import Batcher, Stopped, open_node, zenoh_config
+from loaded import wait_linked
 from ctm.services.recorder.service import record
 from test_transport import pair, state
 
@@ -65,13 +66,7 @@ def test_batched_ticks_are_logged_whole_in_order_and_a_forged_or_replayed_messag
         for node in (plant, *joined):
             node.announce()
             node.wait_for(["recorder"], 10.0)
-        # Peers do not forward for each other: what the injector and the stranger send reaches the
-        # recorder once gossip has linked them to it, which on a loaded machine can come later still.
-        others = {str(session.info.zid()) for session in (injector.session, stranger)}
-        deadline = time.monotonic() + 10.0
-        while not others <= (linked := {str(zid) for zid in recorder.session.info.peers_zid()}):
-            assert time.monotonic() < deadline, f"gossip linked the recorder to {linked}, not to all of {others}"
-            time.sleep(0.01)
+        wait_linked(recorder.session, [injector.session, stranger])  # what they send must reach it
         states, torques = plant.publisher("state"), controller.publisher("torque")
         truths, telemetries = Batcher(plant, ticks=50), Batcher(controller, ticks=30)
         truth, telemetry = truths.publisher("truth"), telemetries.publisher("telemetry")

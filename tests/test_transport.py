@@ -17,6 +17,7 @@ from ctm.common.messages import CODECS, SCHEMA_HASH, State, Torque
 from ctm.apps.launch import free_port
 from ctm.runtime.transport import PeerError, decode, non_finite_field, open_node, publisher_options, zenoh_config
 from ctm.runtime.zconfig import unseen_hint
+from loaded import wait_linked
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 
@@ -177,10 +178,7 @@ def test_a_strangers_tokens_never_count_and_their_going_ends_nothing() -> None:
     with ExitStack() as stack:
         plant, controller, endpoint = pair(stack, "t-stranger")
         stranger = stack.enter_context(zenoh.open(zenoh_config(connect=[endpoint], env={})))
-        deadline = time.monotonic() + 10.0  # linked, so that the token is seen well inside the wait below
-        while str(stranger.info.zid()) not in {str(zid) for zid in plant.session.info.peers_zid()}:
-            assert time.monotonic() < deadline, "the stranger's session never linked to the plant"
-            time.sleep(0.01)
+        wait_linked(plant.session, [stranger])  # so that its token is seen well inside the wait below
         fake = stranger.liveliness().declare_token(token_key("controller", "t-stranger", "none", "0123456789ab"))
         # The wait outlasts the handshake's retries (about a second) on a loaded machine too.
         with pytest.raises(PeerError, match="no controller for run t-stranger within 5 s: a controller's token was "

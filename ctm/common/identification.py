@@ -396,7 +396,7 @@ def consistent_parameters(base: BaseParameters, theta: np.ndarray, std: np.ndarr
         dp = linalg.block_diag(*_rigid(x.reshape(dof, BODY))[1])
         return np.vstack([weighted @ dp, prior[:, None] * dp])
 
-    from scipy import optimize  # here, as scipy.signal below: it costs every `ctm` command's start 0.5 s
+    from scipy import optimize  # here, as scipy.signal above: it costs every `ctm` command's start 0.5 s
 
     start = np.concatenate([_to_log_cholesky(b) for b in bodies])
     # A body the data puts on the boundary of validity (flat) drives a log-diagonal towards −∞, without end:

@@ -243,7 +243,8 @@ def main(scenario: Scenario, config: zenoh.Config, run: str, out: Path, key: byt
                 # session: niced with the rest, on two saturated cores it starved past its links'
                 # 1 s lease, and the recorder "lost every Zenoh link" mid-run.
                 os.nice(NICENESS)
-            live = None if live_port is None else LiveView(live_port)
+            if live_port is not None:
+                live = LiveView(live_port)
             subscribe(node, peer_timeout)
             node.required = frozenset({"plant"})
             writer = LogWriter(out, scenario, run, views=Views(scenario))

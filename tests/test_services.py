@@ -37,6 +37,7 @@ from ctm.common.robots import load_robot
 from ctm.common.scenario import Scenario, ScenarioError, from_json, load_scenario, to_json
 from ctm.common.setup import gateway_of
 from ctm.apps.launch import LaunchError, Services, commands, free_port, run_distributed
+from ctm.runtime.cores import available
 from ctm.runtime.log import read_log
 from ctm.services.recorder.service import NICENESS
 from ctm.runtime.runkey import read_key, write_key
@@ -70,6 +71,11 @@ def test_two_lockstep_runs_at_once_each_reproduce_the_inprocess_run(tmp_path: Pa
     assert len({Path(r.mcap) for r in results}) == 2 and all(Path(r.mcap).parent == tmp_path for r in results)
     for result, scenario in zip(results, scenarios):
         assert_reproduces_inproc(result, scenario)
+    if len(available()) >= 2:  # each run's plant and controller on one processor, its recorder on the others
+        for result in results:
+            chain = result.cpu["plant"].cpus
+            assert result.cpu["controller"].cpus == chain and len(chain) == 1
+            assert result.cpu["recorder"].cpus == sorted(available() - set(chain))
 
 
 @pytest.mark.realtime

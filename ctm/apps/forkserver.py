@@ -12,6 +12,7 @@ of its own: there, each service is a fresh `python -m ctm.services.serve` proces
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import multiprocessing.connection
 import os
@@ -20,6 +21,8 @@ import subprocess
 import sys
 import threading
 from pathlib import Path
+
+from ctm.runtime.cores import pin
 
 # ctm.cli too: a forked child imports the launcher's main module again (multiprocessing's rule), the
 # `ctm` command's is ctm.cli, and a script that starts runs needs the `if __name__ == "__main__":` guard.
@@ -34,8 +37,9 @@ def context() -> multiprocessing.context.BaseContext:
     return forkserver
 
 
-def serve(args: list[str], stdout: Path, stderr: Path) -> None:
-    """`ctm serve ARGS` in this (forked) process, its output to the two files."""
+def serve(args: list[str], stdout: Path, stderr: Path, cpus: set[int] | None = None) -> None:
+    """`ctm serve ARGS` in this (forked) process, its output to the two files, on `cpus` (None: any)."""
+    pin(cpus)
     for fd, path in ((1, stdout), (2, stderr)):
         os.dup2(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600), fd)
     os.environ.pop("ZENOH_CONFIG", None)  # a local run is self-contained
@@ -55,16 +59,18 @@ class Service:
     """One service process, with the part of subprocess.Popen's interface the launcher and its
     tests use (pid, poll, wait, returncode, send_signal, terminate, kill)."""
 
-    def __init__(self, args: list[str], stdout: Path, stderr: Path) -> None:
+    def __init__(self, args: list[str], stdout: Path, stderr: Path, cpus: set[int] | None = None) -> None:
         if multiprocessing.current_process().daemon:
             env = {k: v for k, v in os.environ.items() if k != "ZENOH_CONFIG"}
             with open(stdout, "wb") as out, open(stderr, "wb") as err:
                 self._popen = subprocess.Popen([sys.executable, "-m", "ctm.services.serve", *args], env=env,
                                                stdin=subprocess.DEVNULL, stdout=out, stderr=err)
             self.pid = self._popen.pid
+            with contextlib.suppress(ProcessLookupError):  # long before it opens Zenoh: its threads inherit them
+                pin(cpus, self.pid)
             return
         self._popen = None
-        self._process = context().Process(target=serve, args=(args, stdout, stderr), name=f"ctm serve {args[0]}")
+        self._process = context().Process(target=serve, args=(args, stdout, stderr, cpus), name=f"ctm serve {args[0]}")
         with EXIT_READ:  # start() polls the other children
             self._process.start()
         self.pid = self._process.pid

@@ -31,6 +31,7 @@ from ctm.common.result import CpuUse, RunResult
 from ctm.common.scenario import Scenario, to_json
 from ctm.common.setup import validate
 from ctm.apps.forkserver import Service
+from ctm.runtime.cores import ServiceCpus, lockstep_cores
 from ctm.runtime.cputime import from_output
 from ctm.runtime.log import LogError, read_log
 from ctm.runtime.output import err_console, problems
@@ -116,10 +117,10 @@ class Services:
     """The running service processes (ctm.apps.forkserver), their output files, and the plant's latest
     tick (a `Where`; an agent keeps one per service it started)."""
 
-    def __init__(self, args: dict[str, list[str]], scratch: Path) -> None:
+    def __init__(self, args: dict[str, list[str]], scratch: Path, cpus: ServiceCpus | None = None) -> None:
         self.stderr = {name: scratch / f"{name}.stderr" for name in args}
         self.stdout = {name: scratch / f"{name}.stdout" for name in args}
-        self.procs = {name: Service(arguments, self.stdout[name], self.stderr[name])
+        self.procs = {name: Service(arguments, self.stdout[name], self.stderr[name], (cpus or {}).get(name))
                       for name, arguments in args.items()}
         self.tick = 0
         self.ticked: list[tuple[float, int]] = []  # (monotonic s, tick) of each progress line as it came
@@ -302,8 +303,9 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
         # Once every service has read it, the run's own key leaves the disk: a launcher killed
         # with SIGKILL (which no handler sees) cannot leave it behind in its scratch directory.
         forget_key = (lambda: key_file.unlink(missing_ok=True)) if own_key else None
-        services, failed, caught = supervised(lambda: Services(argv, Path(scratch)), run_id, scenario.steps, progress,
-                                              forget_key)
+        with lockstep_cores(scenario.clock.mode) as cpus:
+            services, failed, caught = supervised(lambda: Services(argv, Path(scratch), cpus), run_id, scenario.steps,
+                                                  progress, forget_key)
         report = failure_report(services, failed) if services else ""
         codes = {name: services.returncode(name) for name in failed}
         cpu = services.cpu_of() if services else {}

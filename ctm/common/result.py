@@ -71,6 +71,7 @@ class CpuUse(Part):
 
     total_s: float
     pools: dict[str, float]  # its threads' CPU seconds by pool: `main` (the service's loop) and Zenoh's by name
+    cpus: list[int] = []  # the processors its loop was allowed to run on (empty: not known)
 
 
 class RunResult(Part, omit_defaults=True):

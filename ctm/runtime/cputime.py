@@ -17,6 +17,7 @@ import resource
 import msgspec
 
 from ctm.common.result import CpuUse
+from ctm.runtime.cores import available
 
 TICKS_PER_S = os.sysconf("SC_CLK_TCK")
 POOL = re.compile(r"[-_ ]?\d+$")  # a thread name's number in its pool: `rx-3` → `rx`
@@ -54,7 +55,8 @@ def own_use() -> CpuUse:
     usage = resource.getrusage(resource.RUSAGE_SELF)
     total, live = usage.ru_utime + usage.ru_stime, pools()
     # Threads that have ended (zenoh-python's callback threads end with the session) are only in the total.
-    return CpuUse(total_s=total, pools={**live, "ended": max(0.0, total - sum(live.values()))})
+    return CpuUse(total_s=total, pools={**live, "ended": max(0.0, total - sum(live.values()))},
+                  cpus=sorted(available()))
 
 
 def report_line() -> str:

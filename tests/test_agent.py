@@ -8,6 +8,7 @@ writes its output: a service left running is found by the files it holds open th
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -38,6 +39,7 @@ from ctm.apps.hosts import CTM, listed, placed_run, start, terminate, wait_for_a
 from ctm.apps.inproc import run_inproc
 from ctm.apps.launch import free_port
 from ctm.apps.placement import Fleet
+from ctm.runtime.cores import SLOTS
 from ctm.runtime.log import read_log
 from ctm.runtime.runkey import write_fleet_key
 from ctm.runtime.transport import zenoh_config
@@ -332,6 +334,15 @@ def test_an_agent_stopped_mid_run_stops_its_services_and_the_run_says_so(network
     assert "the controller of run" in [e for e in read_log(mcap).events if e["kind"] == "aborted"][-1]["detail"]
 
 
+def lockable(path: Path) -> bool:
+    with open(path) as file:
+        try:
+            fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return False
+    return True
+
+
 @pytest.mark.processes
 def test_sigterm_to_a_local_run_stops_its_services_and_leaves_no_scratch_directory(tmp_path: Path) -> None:
     scratch, out = tmp_path / "tmp", tmp_path / "runs"
@@ -349,6 +360,8 @@ def test_sigterm_to_a_local_run_stops_its_services_and_leaves_no_scratch_directo
     finally:
         terminate([run])
     assert run.returncode == 128 + signal.SIGTERM, stderr
-    assert serving(scratch) == [] and list(scratch.iterdir()) == []
+    slots = scratch / SLOTS.name  # the machine's chain slots (ctm/runtime/cores.py) outlive runs, but none is held
+    assert serving(scratch) == [] and [path for path in scratch.iterdir() if path != slots] == []
+    assert [slot.name for slot in slots.glob("*.*") if not lockable(slot)] == []
     result = json.loads(stdout)
     assert result["signal"] == signal.SIGTERM and read_log(Path(result["mcap"])).complete

@@ -5,6 +5,8 @@ from __future__ import annotations
 import multiprocessing
 from pathlib import Path
 
+import pytest
+
 from ctm.runtime.cores import lockstep_cores
 
 
@@ -29,6 +31,7 @@ def hold_a_chain(slots: Path, taken, release) -> None:
         release.wait(30)
 
 
+@pytest.mark.processes
 def test_launchers_in_other_processes_see_each_others_chains_and_a_dead_ones_go(tmp_path: Path) -> None:
     """A campaign's worker processes, each with a run: the second chain goes to the other processor;
     a launcher that died (killed, no cleanup) holds nothing."""

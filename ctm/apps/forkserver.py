@@ -12,7 +12,6 @@ of its own: there, each service is a fresh `python -m ctm.services.serve` proces
 
 from __future__ import annotations
 
-import contextlib
 import multiprocessing
 import multiprocessing.connection
 import os
@@ -66,8 +65,7 @@ class Service:
                 self._popen = subprocess.Popen([sys.executable, "-m", "ctm.services.serve", *args], env=env,
                                                stdin=subprocess.DEVNULL, stdout=out, stderr=err)
             self.pid = self._popen.pid
-            with contextlib.suppress(ProcessLookupError):  # long before it opens Zenoh: its threads inherit them
-                pin(cpus, self.pid)
+            pin(cpus, self.pid)  # long before it opens Zenoh: its threads inherit them
             return
         self._popen = None
         self._process = context().Process(target=serve, args=(args, stdout, stderr, cpus), name=f"ctm serve {args[0]}")

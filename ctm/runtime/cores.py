@@ -15,11 +15,10 @@ when its holder ends, however it ends, so a killed launcher leaves no processor 
 
 from __future__ import annotations
 
-import contextlib
 import fcntl
 import os
 import tempfile
-from contextlib import ExitStack, contextmanager
+from contextlib import ExitStack, contextmanager, suppress
 from pathlib import Path
 from typing import Iterator
 
@@ -55,7 +54,7 @@ def lockstep_cores(mode: str, cpus: set[int] | None = None, slots: Path = SLOTS)
 def _take_chain(cpus: list[int], slots: Path, held: ExitStack) -> int | None:
     """The processor of `cpus` the fewest chains hold now, with a slot of it held (in `held`)."""
     slots.mkdir(exist_ok=True)
-    with contextlib.suppress(OSError):  # another user's directory: theirs to open up
+    with suppress(OSError):  # another user's directory: theirs to open up
         os.chmod(slots, 0o1777)  # shared by every user's runs, as the temporary directory is
     with _locked(slots / "choosing", fcntl.LOCK_EX):  # one launcher at a time counts and takes
         load = {cpu: _holders(slots, cpu) for cpu in cpus}
@@ -93,6 +92,8 @@ def _locked(path: Path, how: int) -> Iterator[None]:
 
 
 def pin(cpus: set[int] | None, pid: int = 0) -> None:
-    """Keep process `pid` (0: this one) on `cpus`, where the OS allows it; threads it starts later inherit them."""
+    """Keep process `pid` (0: this one) on `cpus`, where the OS allows it (a process gone, or a
+    processor taken away meanwhile, leaves it as it was); threads it starts later inherit them."""
     if cpus and hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(pid, cpus)
+        with suppress(OSError):
+            os.sched_setaffinity(pid, cpus)

@@ -17,8 +17,8 @@ from ctm.common.messages import BATCH_CODEC, CODECS, TICK_KINDS, Batch, Sealed, 
 from ctm.common.scenario import load_scenario
 from ctm.runtime.log import LogWriter
 from ctm.runtime.transport import Batcher, Stopped, open_node, zenoh_config
-from loaded import wait_linked
 from ctm.services.recorder.service import record
+from loaded import wait_linked
 from test_transport import pair, state
 
 

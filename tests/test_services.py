@@ -39,9 +39,9 @@ from ctm.common.setup import gateway_of
 from ctm.apps.launch import LaunchError, Services, commands, free_port, run_distributed
 from ctm.runtime.cores import available
 from ctm.runtime.log import read_log
-from ctm.services.recorder.service import NICENESS
 from ctm.runtime.runkey import read_key, write_key
 from ctm.runtime.transport import BATCH_TICKS, open_node, zenoh_config
+from ctm.services.recorder.service import NICENESS
 from loaded import RATE_HZ
 from test_transport import state
 

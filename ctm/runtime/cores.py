@@ -53,9 +53,11 @@ def lockstep_cores(mode: str, cpus: set[int] | None = None, slots: Path = SLOTS)
 
 def _take_chain(cpus: list[int], slots: Path, held: ExitStack) -> int | None:
     """The processor of `cpus` the fewest chains hold now, with a slot of it held (in `held`)."""
-    slots.mkdir(exist_ok=True)
-    with suppress(OSError):  # another user's directory: theirs to open up
-        os.chmod(slots, 0o1777)  # shared by every user's runs, as the temporary directory is
+    try:
+        slots.mkdir()
+        os.chmod(slots, 0o1777)  # shared by every user's runs, as the temporary directory is (umask aside)
+    except FileExistsError:
+        pass
     with _locked(slots / "choosing", fcntl.LOCK_EX):  # one launcher at a time counts and takes
         load = {cpu: _holders(slots, cpu) for cpu in cpus}
         free = [(chains, cpu) for cpu, (chains, slot) in load.items() if slot is not None]

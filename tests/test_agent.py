@@ -353,7 +353,8 @@ def test_sigterm_to_a_local_run_stops_its_services_and_leaves_no_scratch_directo
     try:
         deadline = time.monotonic() + 120
         while not any(p.stat().st_size > 100_000 for p in out.glob("*.mcap")):
-            assert time.monotonic() < deadline and run.poll() is None, run.stderr
+            assert run.poll() is None, f"ctm run ended early: {run.communicate()[1]}"
+            assert time.monotonic() < deadline, "ctm run wrote no 100 kB of log in 120 s"
             time.sleep(0.1)
         run.send_signal(signal.SIGTERM)
         stdout, stderr = run.communicate(timeout=60)

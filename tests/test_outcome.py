@@ -8,6 +8,7 @@ import math
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import msgspec
@@ -20,7 +21,7 @@ from ctm.common.outcome import verdict
 from ctm.common.scenario import Scenario, ScenarioError, load_scenario
 from ctm.common.setup import robot_of, validate
 from ctm.apps.launch import free_port
-from ctm.runtime.log import read_log
+from ctm.runtime.log import LogError, read_log
 from ctm.services.gateway.drives import open_drive
 from test_services import write_key_file
 
@@ -142,6 +143,19 @@ def test_a_log_missing_ticks_is_never_ok_and_says_how_many() -> None:
         "the plant aborted the run at tick 1500: stopped by a signal (the log holds 223 of its ticks)")
 
 
+def logged_ticks(mcap: Path, ticks: int, deadline: float) -> None:
+    """Return once the log a recorder is writing holds `ticks` ticks (Lockstep's Batches of 50 reach
+    it after the plant has gone on: on a loaded machine, hundreds of ticks after)."""
+    while True:
+        try:
+            if read_log(mcap).trace.ticks >= ticks:
+                return
+        except (OSError, LogError):  # not yet written, or cut inside its open chunk
+            pass
+        assert time.monotonic() < deadline, f"the recorder logged fewer than {ticks} ticks in time"
+        time.sleep(0.2)
+
+
 @pytest.mark.processes
 def test_a_router_killed_mid_run_is_called_the_link_in_the_log_and_the_services_messages(tmp_path: Path) -> None:
     """Through a router, all three services lose their links at once: they say it is the link, and
@@ -161,6 +175,7 @@ def test_a_router_killed_mid_run_is_called_the_link_in_the_log_and_the_services_
         for line in services["plant"].stdout:  # the run is under way
             if line.startswith("progress") and int(line.split()[1]) > 400:
                 break
+        logged_ticks(mcap, 300, deadline=time.monotonic() + 60)  # a loaded recorder trails the plant
         router.send_signal(signal.SIGKILL)
         codes = {name: proc.wait(timeout=60) for name, proc in services.items()}
         errors = {name: proc.stderr.read() for name, proc in services.items()}
@@ -171,8 +186,7 @@ def test_a_router_killed_mid_run_is_called_the_link_in_the_log_and_the_services_
     assert codes["plant"] == 1 and "lost every Zenoh link" in errors["plant"], errors
     assert codes["recorder"] == 1 and "lost every Zenoh link" in errors["recorder"], errors
     log = read_log(mcap)
-    # Lockstep sends the recorder its ticks in Batches of 50: those put before tick 400 are in, bar the
-    # last one or two, which may have been on the link as it went.
+    # What the recorder had written before the cut stays in its log.
     assert log.complete and log.trace.ticks >= 300
     noted = [e for e in log.events if e["source"] == "recorder" and e["kind"] == "aborted"]
     assert noted and "lost every Zenoh link" in noted[0]["detail"]

@@ -42,7 +42,7 @@ from ctm.runtime.log import read_log
 from ctm.runtime.runkey import read_key, write_key
 from ctm.runtime.transport import BATCH_TICKS, open_node, zenoh_config
 from ctm.services.recorder.service import NICENESS
-from loaded import RATE_HZ
+from loaded import LOADED, RATE_HZ, sets
 from test_transport import state
 
 TICK_KINDS = ("state", "torque", "telemetry", "truth")
@@ -81,8 +81,9 @@ def test_two_lockstep_runs_at_once_each_reproduce_the_inprocess_run(tmp_path: Pa
 @pytest.mark.realtime
 @pytest.mark.processes
 def test_realtime_run_reports_round_trips_and_misses(tmp_path: Path) -> None:
+    ticks = 500  # at the rate of tests/loaded.py, with its patient watchdog: at 1 kHz, beside two busy loops, it tripped
     out = subprocess.run([sys.executable, "-m", "ctm.cli", "run", "paper-panda6", "--mode", "realtime",
-                          "--set", "duration=0.5", "--out", str(tmp_path), "--json"],
+                          *sets(*LOADED, f"duration={ticks / RATE_HZ:g}"), "--out", str(tmp_path), "--json"],
                          capture_output=True, text=True, timeout=90)
     result = json.loads(out.stdout)
     # A loaded machine may miss more than the 1 % a run may miss and still be `ok`: it says so.
@@ -91,8 +92,8 @@ def test_realtime_run_reports_round_trips_and_misses(tmp_path: Path) -> None:
     assert 0 < result["rtt_us"]["p50"] <= result["rtt_us"]["p99"] <= result["rtt_us"]["max"]
     log = read_log(Path(result["mcap"]))
     # Realtime drops a message rather than stall the loop on a full queue: rare on loopback.
-    lost = 500 - log.trace.ticks
-    assert 0 <= lost <= 5 and log.counts["state"] <= 500
+    lost = ticks - log.trace.ticks
+    assert 0 <= lost <= 5 and log.counts["state"] <= ticks
     end = next(e for e in log.events if e["kind"] == "end")
     # The last State is sent before its tick's miss can be counted: the end Event has the full count.
     missed = end["counts"].get("missed", 0)

@@ -25,8 +25,11 @@ from ctm.runtime.cores import pin
 
 # ctm.cli too: a forked child imports the launcher's main module again (multiprocessing's rule), the
 # `ctm` command's is ctm.cli, and a script that starts runs needs the `if __name__ == "__main__":` guard.
+# typer._adapters: Typer converts a command's arguments through Pydantic, which it imports at the first
+# parse; each service parsing its `ctm serve` line paid ~90 ms of CPU for it, three a run (forkserver
+# skips a preload module that no longer exists).
 PRELOAD = ("ctm.cli", "ctm.services.serve", "ctm.services.gateway.service", "ctm.services.controller.service",
-           "ctm.services.recorder.service", "ctm.services.plant_sim.drive", "ctm.common.plant")
+           "ctm.services.recorder.service", "ctm.services.plant_sim.drive", "ctm.common.plant", "typer._adapters")
 
 
 def context() -> multiprocessing.context.BaseContext:

@@ -36,7 +36,8 @@ from ctm.common.result import RunResult
 from ctm.common.robots import load_robot
 from ctm.common.scenario import Scenario, ScenarioError, from_json, load_scenario, to_json
 from ctm.common.setup import gateway_of
-from ctm.apps.launch import LaunchError, Services, commands, free_port, run_distributed
+from ctm.apps.launch import (SOCKET_PATH_MAX, LaunchError, Services, commands, free_port, local_endpoint,
+                             run_distributed)
 from ctm.runtime.cores import available
 from ctm.runtime.log import read_log
 from ctm.runtime.runkey import read_key, write_key
@@ -76,6 +77,14 @@ def test_two_lockstep_runs_at_once_each_reproduce_the_inprocess_run(tmp_path: Pa
             chain = result.cpu["plant"].cpus
             assert result.cpu["controller"].cpus == chain and len(chain) == 1
             assert result.cpu["recorder"].cpus == sorted(available() - set(chain))
+
+
+def test_a_local_run_links_over_a_unix_socket_of_its_own_unless_its_path_is_too_long(tmp_path: Path) -> None:
+    assert local_endpoint(tmp_path) == f"unixsock-stream/{tmp_path.resolve()}/plant.sock"
+    deep = tmp_path.resolve() / ("d" * (SOCKET_PATH_MAX - len(str(tmp_path.resolve())) - len("//plant.sock")))
+    assert len(str(deep / "plant.sock")) == SOCKET_PATH_MAX
+    assert local_endpoint(deep) == f"unixsock-stream/{deep}/plant.sock"
+    assert local_endpoint(deep.parent / f"{deep.name}d").startswith("tcp/127.0.0.1:")  # one byte more: a port
 
 
 @pytest.mark.realtime

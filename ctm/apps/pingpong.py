@@ -1,4 +1,5 @@
-"""Bare zenoh-python ping-pong on loopback: the transport's own round trip, as a baseline.
+"""Bare zenoh-python ping-pong between two processes of this machine, over the link a local run's
+services use: the transport's own round trip, as a baseline.
 
 Two processes, one peer each, the publishers set up as the realtime loop's State and Torque
 (`publisher_options(..., "realtime")`). The ping side puts a payload at `rate` Hz on the absolute
@@ -14,13 +15,15 @@ import argparse
 import json
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
 from ctm.runtime.clock import wait_until
-from ctm.apps.launch import free_port
+from ctm.apps.launch import local_endpoint
 from ctm.runtime.scheduling import RT_PRIORITY, realtime_priority
 from ctm.runtime.transport import publisher_options, zenoh_config
 
@@ -48,7 +51,12 @@ def ping(seconds: float = 10.0, rate: float = 1000.0, size: int = 130, count: in
 
 
 def exchange(seconds: float, rate: float, size: int, count: int | None) -> dict:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    """Over the link a local run's services use (`local_endpoint`)."""
+    with tempfile.TemporaryDirectory(prefix="ctm-pingpong-") as scratch:
+        return exchange_at(local_endpoint(Path(scratch)), seconds, rate, size, count)
+
+
+def exchange_at(endpoint: str, seconds: float, rate: float, size: int, count: int | None) -> dict:
     with zenoh.open(zenoh_config(listen=[endpoint])) as session:
         echoes = session.declare_subscriber(PONG)
         alive = session.liveliness().declare_subscriber(PONG, history=True)

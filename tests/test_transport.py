@@ -3,17 +3,20 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from contextlib import ExitStack
 from pathlib import Path
 
 import pytest
 import zenoh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ctm.common.auth import new_key
 from ctm.common.keys import (KeyExprError, check_run_id, data_key, data_keys, parse_token, run_wildcard, token_key,
                          tokens_of_run)
-from ctm.common.messages import CODECS, SCHEMA_HASH, State, Torque
+from ctm.common.messages import CODECS, SCHEMA_HASH, Event, State, Telemetry, Torque
 from ctm.apps.launch import free_port
 from ctm.runtime.transport import PeerError, decode, non_finite_field, open_node, publisher_options, zenoh_config
 from ctm.runtime.zconfig import unseen_hint
@@ -92,6 +95,39 @@ def test_non_finite_fields_are_named() -> None:
     assert non_finite_field(state(1, [0.0, float("nan")])) == "q"
     assert non_finite_field(state(1, [0.0], rtt_us=float("inf"))) == "rtt_us"
     assert non_finite_field(state(1, [0.0])) == ""
+    assert non_finite_field(state(1, [1e308, 1e308], dq=[0.0, 0.0])) == ""  # the sum overflows, no value does
+    assert non_finite_field(Event(t=float("-inf"), source="plant", kind="end")) == "t"
+    assert non_finite_field(Event(t=0.0, source="plant", kind="start", channels=["state"])) == ""
+
+
+def first_non_finite(message: State | Telemetry) -> str:
+    """The reference: every field of the message, value by value, in the schema's order."""
+    for name in message.__struct_fields__:
+        value = getattr(message, name)
+        if isinstance(value, float) and not math.isfinite(value):
+            return name
+        if isinstance(value, list) and not all(math.isfinite(v) for v in value):
+            return name
+    return ""
+
+
+FLOATS = st.floats(allow_nan=True, allow_infinity=True)
+VECTORS = st.lists(FLOATS, max_size=7)
+
+
+@settings(max_examples=300, deadline=None)
+@given(q=VECTORS, applied=VECTORS, dq=st.none() | VECTORS, rtt_us=st.none() | FLOATS, t=FLOATS)
+def test_the_non_finite_field_named_is_the_first_one_value_by_value(q, applied, dq, rtt_us, t) -> None:
+    message = State(seq=1, t=t, q=q, safe=False, applied=applied, applied_seq=0, applied_as="command", misses=0,
+                    dq=dq, rtt_us=rtt_us)
+    assert non_finite_field(message) == first_non_finite(message)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(VECTORS, min_size=7, max_size=7))
+def test_the_non_finite_telemetry_field_is_named(vectors: list[list[float]]) -> None:
+    message = Telemetry(seq=1, t=0.0, **dict(zip(("q_d", "dq_d", "q_hat", "dq_hat", "u", "u_psi", "tau"), vectors)))
+    assert non_finite_field(message) == first_non_finite(message)
 
 
 def pair(stack: ExitStack, run: str, peer: str = "controller", key: bytes | None | str = "same") -> tuple:

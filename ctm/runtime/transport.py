@@ -20,15 +20,19 @@ SIGTERM ends the service's loop with an exception that carries the message to pr
 
 from __future__ import annotations
 
+import functools
 import gc
 import json
 import math
+import operator
 import queue
 import os
 import sys
 import threading
 import time
+import typing
 from collections import Counter, deque
+from itertools import chain
 from contextlib import contextmanager
 from typing import Callable, Iterator, Sequence
 
@@ -520,17 +524,37 @@ def decode(kind: str, payload: bytes) -> tuple[msgspec.Struct | None, str]:
         return None, f"undecodable {kind}: {err}"
 
 
+def _holds_floats(annotation: object) -> bool:
+    """float, list[float], or either | None."""
+    return annotation is float or any(_holds_floats(arg) for arg in typing.get_args(annotation))
+
+
+def _values_of(names: tuple[str, ...]) -> Callable[[msgspec.Struct], tuple]:
+    """The values of the fields `names` of a message, as a tuple, in one C call where there are two or more."""
+    if len(names) >= 2:
+        return operator.attrgetter(*names)
+    return lambda message: tuple(getattr(message, name) for name in names)
+
+
+@functools.cache
+def _float_fields(kind: type[msgspec.Struct]) -> tuple[tuple[str, ...], Callable, Callable]:
+    """The fields of `kind` that hold floats by its schema; what reads its lists of them, and its scalars."""
+    fields = [field for field in msgspec.structs.fields(kind) if _holds_floats(field.type)]
+    lists = tuple(field.name for field in fields
+                  if any(typing.get_origin(t) is list for t in (field.type, *typing.get_args(field.type))))
+    scalars = tuple(field.name for field in fields if field.name not in lists)
+    return tuple(field.name for field in fields), _values_of(lists), _values_of(scalars)
+
+
 def non_finite_field(message: msgspec.Struct) -> str:
     """The first field of `message` that holds a NaN or an infinity ("" if none)."""
-    for name in message.__struct_fields__:
+    names, lists, scalars = _float_fields(type(message))
+    # The usual case in one sum in C, which NaN and ±inf make non-finite (an overflow too: the loop clears it).
+    if math.isfinite(sum(chain.from_iterable(filter(None, lists(message)))) + sum(filter(None, scalars(message)))):
+        return ""
+    for name in names:
         value = getattr(message, name)
-        values = (value,) if isinstance(value, float) else value if isinstance(value, list) else ()
-        try:
-            if math.isfinite(sum(values)):  # the usual case in one C loop; NaN and ±inf make the sum so
-                continue
-        except TypeError:  # not numbers (the channels of an Event)
-            continue
-        if not all(math.isfinite(v) for v in values):
+        if not all(math.isfinite(v) for v in (value if isinstance(value, list) else (value or 0.0,))):
             return name
     return ""
 

@@ -79,12 +79,13 @@ def test_two_lockstep_runs_at_once_each_reproduce_the_inprocess_run(tmp_path: Pa
             assert result.cpu["recorder"].cpus == sorted(available() - set(chain))
 
 
-def test_a_local_run_links_over_a_unix_socket_of_its_own_unless_its_path_is_too_long(tmp_path: Path) -> None:
-    assert local_endpoint(tmp_path) == f"unixsock-stream/{tmp_path.resolve()}/plant.sock"
+def test_a_local_lockstep_run_links_over_a_unix_socket_of_its_own_a_realtime_one_over_loopback(tmp_path: Path) -> None:
+    assert local_endpoint(tmp_path, "lockstep") == f"unixsock-stream/{tmp_path.resolve()}/plant.sock"
+    assert local_endpoint(tmp_path, "realtime").startswith("tcp/127.0.0.1:")
     deep = tmp_path.resolve() / ("d" * (SOCKET_PATH_MAX - len(str(tmp_path.resolve())) - len("//plant.sock")))
     assert len(str(deep / "plant.sock")) == SOCKET_PATH_MAX
-    assert local_endpoint(deep) == f"unixsock-stream/{deep}/plant.sock"
-    assert local_endpoint(deep.parent / f"{deep.name}d").startswith("tcp/127.0.0.1:")  # one byte more: a port
+    assert local_endpoint(deep, "lockstep") == f"unixsock-stream/{deep}/plant.sock"
+    assert local_endpoint(deep.parent / f"{deep.name}d", "lockstep").startswith("tcp/127.0.0.1:")  # a byte more
 
 
 @pytest.mark.realtime

@@ -1,8 +1,8 @@
 """`ctm run` without `--inproc`: plant, controller and recorder as three OS processes on loopback.
 
-The plant listens on a Unix socket in the run's own scratch directory (the others connect to it),
-so runs started side by side neither share a link nor, with run ids in every key, see each other's
-messages. It shows a progress bar from the plant's `progress` lines once a run takes more than a
+The plant listens on an endpoint of the run's own (in lockstep a Unix socket in its scratch
+directory, in realtime a free loopback port; the others connect to it), so runs started side by
+side neither share a link nor, with run ids in every key, see each other's messages. It shows a progress bar from the plant's `progress` lines once a run takes more than a
 second, stops every service if one fails (quoting its stderr) or when it is stopped itself (Ctrl-C,
 SIGTERM: the recorder then finalises the log), and evaluates the MCAP.
 
@@ -76,12 +76,17 @@ def free_port() -> int:
 SOCKET_PATH_MAX = 100  # a Unix socket's address holds 108 bytes on Linux, fewer elsewhere
 
 
-def local_endpoint(directory: Path) -> str:
-    """Where a plant listens for services of this machine only: a Unix socket in `directory`, which
-    costs a message less CPU than TCP on loopback (a bare round trip 113 against 136–146 µs, measured
-    here) and has no port to race for; a free loopback port where the path is too long for one."""
+def local_endpoint(directory: Path, mode: str) -> str:
+    """Where a plant listens for services of this machine only. Lockstep: a Unix socket in
+    `directory`, which costs a message less CPU than TCP on loopback (a bare round trip 113 against
+    136–146 µs, measured here) and has no port to race for; a free port where the path would not fit
+    one. Realtime: a free loopback port. Its kernel buffers ride out a recorder the machine starves
+    for a moment, a Unix socket's do not: realtime drops what its queues cannot take, and over one
+    the log of a 1 kHz run beside three busy loops kept 346 of its 3000 States."""
     path = Path(directory).resolve() / "plant.sock"
-    return f"unixsock-stream/{path}" if len(str(path)) <= SOCKET_PATH_MAX else f"tcp/127.0.0.1:{free_port()}"
+    if mode == "lockstep" and len(str(path)) <= SOCKET_PATH_MAX:
+        return f"unixsock-stream/{path}"
+    return f"tcp/127.0.0.1:{free_port()}"
 
 
 def serve_command(service: str, spec: Path, run_id: str, peer_timeout: float, key_file: Path, transport: list[str],
@@ -293,8 +298,8 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
     them, plus `mcap` (and `failed`, the services that did not exit 0, and `signal`, if a signal
     stopped the run). A run that failed before its recorder wrote a log raises LaunchError.
 
-    The plant listens on `endpoint` (default: a Unix socket in the run's scratch directory,
-    `local_endpoint`), where others may join the run; with `live`, the recorder serves the run to
+    The plant listens on `endpoint` (default: `local_endpoint`, a Unix socket in the run's scratch
+    directory in lockstep), where others may join the run; with `live`, the recorder serves the run to
     Foxglove on that WebSocket port as it goes; `rt_priority` sets the realtime plant's and
     controller's SCHED_FIFO priority (0: none). The services authenticate each other with the key in `key_file` (default: a new one, for this run only)."""
     validate(scenario)  # a bad scenario is one clear error here, not three services failing
@@ -303,7 +308,7 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
     run_id = check_run_id(run_id or new_run_id(scenario))
     mcap = Path(out_dir) / f"{run_id}.mcap"
     with tempfile.TemporaryDirectory(prefix="ctm-run-") as scratch:
-        endpoint = endpoint or local_endpoint(Path(scratch))
+        endpoint = endpoint or local_endpoint(Path(scratch), scenario.clock.mode)
         spec = Path(scratch) / "scenario.json"
         spec.write_bytes(to_json(scenario))
         own_key = key_file is None

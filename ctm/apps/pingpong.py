@@ -1,5 +1,5 @@
 """Bare zenoh-python ping-pong between two processes of this machine, over the link a local run's
-services use: the transport's own round trip, as a baseline.
+services use (lockstep's unpaced, realtime's paced): the transport's own round trip, as a baseline.
 
 Two processes, one peer each, the publishers set up as the realtime loop's State and Torque
 (`publisher_options(..., "realtime")`). The ping side puts a payload at `rate` Hz on the absolute
@@ -51,9 +51,11 @@ def ping(seconds: float = 10.0, rate: float = 1000.0, size: int = 130, count: in
 
 
 def exchange(seconds: float, rate: float, size: int, count: int | None) -> dict:
-    """Over the link a local run's services use (`local_endpoint`)."""
+    """Over the link a local run of its kind uses (`local_endpoint`): unpaced, a lockstep run's; paced,
+    a realtime run's."""
     with tempfile.TemporaryDirectory(prefix="ctm-pingpong-") as scratch:
-        return exchange_at(local_endpoint(Path(scratch)), seconds, rate, size, count)
+        endpoint = local_endpoint(Path(scratch), "realtime" if rate else "lockstep")
+        return exchange_at(endpoint, seconds, rate, size, count)
 
 
 def exchange_at(endpoint: str, seconds: float, rate: float, size: int, count: int | None) -> dict:

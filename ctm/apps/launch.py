@@ -1,10 +1,11 @@
-"""`ctm run` without `--inproc`: plant, controller and recorder as three OS processes on loopback.
+"""`ctm run` without `--inproc`: plant, controller and recorder as three OS processes on this machine.
 
 The plant listens on an endpoint of the run's own (in lockstep a Unix socket in its scratch
 directory, in realtime a free loopback port; the others connect to it), so runs started side by
-side neither share a link nor, with run ids in every key, see each other's messages. It shows a progress bar from the plant's `progress` lines once a run takes more than a
-second, stops every service if one fails (quoting its stderr) or when it is stopped itself (Ctrl-C,
-SIGTERM: the recorder then finalises the log), and evaluates the MCAP.
+side neither share a link nor, with run ids in every key, see each other's messages. The launcher
+shows a progress bar from the plant's `progress` lines once a run takes more than a second, stops
+every service if one fails (quoting its stderr) or when it is stopped itself (Ctrl-C, SIGTERM: the
+recorder then finalises the log), and evaluates the MCAP.
 
 Supervising, stopping, the bar and the outcome see the services through `Where`, so that a run
 placed on the agents of other machines (ctm.apps.placement) goes through the same code.
@@ -301,7 +302,8 @@ def run_distributed(scenario: Scenario, out_dir: Path, progress: bool = True, ru
     The plant listens on `endpoint` (default: `local_endpoint`, a Unix socket in the run's scratch
     directory in lockstep), where others may join the run; with `live`, the recorder serves the run to
     Foxglove on that WebSocket port as it goes; `rt_priority` sets the realtime plant's and
-    controller's SCHED_FIFO priority (0: none). The services authenticate each other with the key in `key_file` (default: a new one, for this run only)."""
+    controller's SCHED_FIFO priority (0: none). The services authenticate each other with the key
+    in `key_file` (default: a new one, for this run only)."""
     validate(scenario)  # a bad scenario is one clear error here, not three services failing
     check_drive(scenario)
     check_output(Path(out_dir))

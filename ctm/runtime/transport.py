@@ -32,8 +32,8 @@ import threading
 import time
 import typing
 from collections import Counter, deque
-from itertools import chain
 from contextlib import contextmanager
+from itertools import chain
 from typing import Callable, Iterator, Sequence
 
 import msgspec
@@ -524,11 +524,6 @@ def decode(kind: str, payload: bytes) -> tuple[msgspec.Struct | None, str]:
         return None, f"undecodable {kind}: {err}"
 
 
-def _holds_floats(annotation: object) -> bool:
-    """float, list[float], or either | None."""
-    return annotation is float or any(_holds_floats(arg) for arg in typing.get_args(annotation))
-
-
 def _values_of(names: tuple[str, ...]) -> Callable[[msgspec.Struct], tuple]:
     """The values of the fields `names` of a message, as a tuple, in one C call where there are two or more."""
     if len(names) >= 2:
@@ -536,14 +531,20 @@ def _values_of(names: tuple[str, ...]) -> Callable[[msgspec.Struct], tuple]:
     return lambda message: tuple(getattr(message, name) for name in names)
 
 
+def _float_kind(annotation: object) -> str:
+    """"list" for list[float], "float" for float (either | None), "" for anything else."""
+    types = (annotation, *typing.get_args(annotation))
+    return "list" if list[float] in types else "float" if float in types else ""
+
+
 @functools.cache
 def _float_fields(kind: type[msgspec.Struct]) -> tuple[tuple[str, ...], Callable, Callable]:
-    """The fields of `kind` that hold floats by its schema; what reads its lists of them, and its scalars."""
-    fields = [field for field in msgspec.structs.fields(kind) if _holds_floats(field.type)]
-    lists = tuple(field.name for field in fields
-                  if any(typing.get_origin(t) is list for t in (field.type, *typing.get_args(field.type))))
-    scalars = tuple(field.name for field in fields if field.name not in lists)
-    return tuple(field.name for field in fields), _values_of(lists), _values_of(scalars)
+    """The fields of `kind` that its schema types as floats, in its order; what reads those that are
+    lists of floats, and those that are single floats."""
+    kinds = {field.name: _float_kind(field.type) for field in msgspec.structs.fields(kind)}
+    lists = tuple(name for name, found in kinds.items() if found == "list")
+    scalars = tuple(name for name, found in kinds.items() if found == "float")
+    return tuple(name for name, found in kinds.items() if found), _values_of(lists), _values_of(scalars)
 
 
 def non_finite_field(message: msgspec.Struct) -> str:

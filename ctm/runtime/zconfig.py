@@ -3,9 +3,10 @@
 A JSON5 file (`--config`, else the file named by `ZENOH_CONFIG`) or the embedded default, with
 `--connect` / `--listen` endpoints laid over it. The embedded default is a peer on loopback with
 multicast scouting off and an OS-chosen listening port, so a local run needs no router and two
-runs on one machine never fight over a port: the launcher has the plant listen on an endpoint
-of the run's own (ctm.apps.launch.local_endpoint), the others connect to it, and gossip through the plant completes the mesh (in
-peer mode a peer does not forward for others, so every pair needs its own link).
+runs on one machine never fight over a port: the launcher has the plant listen on an endpoint of
+the run's own (ctm.apps.launch.local_endpoint), the others connect to it, and gossip through the
+plant completes the mesh (in peer mode a peer does not forward for others, so every pair needs
+its own link).
 """
 
 from __future__ import annotations

@@ -32,13 +32,21 @@ from ctm.services.cia402.emulator import HEARTBEAT_LOST, Behaviour, Fault, Proce
 from ctm.services.cia402.power import (ENABLED, FAULT, QUICK_STOP, READY, SWITCH_ON_DISABLED, SWITCHED_ON, command_of,
                                    next_state, statusword)
 from ctm.services.cia402.settings import default_rated_torque, settings_of, to_per_mille
+from loaded import LOADED, RATE_HZ
 from test_services import PATIENT_WATCHDOG, assert_all_end_cleanly, started_run, stop_controller_for
 
-RATE = ("clock.rate=250",)
+RATE = (f"clock.rate={RATE_HZ:g}",)
 
 
 def options(**values: object) -> list[str]:
     return [f"plant.options.{key}={value}" for key, value in values.items()]
+
+
+# A whole run whose subject is not the bus's timing: a loaded 2-core machine has stalled the
+# emulator past plant.options.sync_timeout's 50 ms (on CI: the run aborted at a late TPDO before the
+# fault it was about), and the drive past the servos' 100 ms heartbeat consumer time.
+PATIENT_SERVOS = options(sync_timeout=0.5, master_heartbeat=1.0)
+PATIENT_BUS = (*LOADED, *PATIENT_SERVOS)
 
 
 def sets_of(assignments: list[str]) -> list[str]:
@@ -366,9 +374,9 @@ def runs(tmp_path: Path, sets: list[str], drive: str = "cia402") -> tuple[dict, 
 @pytest.mark.processes
 @pytest.mark.realtime
 def test_a_geared_servo_in_vendor_units_tracks_as_the_simulator_and_wrong_units_are_refused(tmp_path: Path) -> None:
-    sets = [*RATE, "duration=3", "gateway.watchdog_misses=1000", "gateway.watchdog_timeout=2"]  # not about it
+    sets = [*LOADED, "duration=3"]
     baseline, _ = runs(tmp_path, sets, "pinocchio")
-    with Servos([*sets, *GEARED], BRAKE) as servos:
+    with Servos([*sets, *PATIENT_SERVOS, *GEARED], BRAKE) as servos:
         # First, while the arm is where the scenario starts: the run stops it at its end pose.
         wrong, refused = runs(tmp_path, [*servos.sets, *options(increments_per_revolution=2**20)])
         geared, out = runs(tmp_path, servos.sets)
@@ -402,7 +410,7 @@ def torque_off_speeds(said: str, nodes: tuple[int, ...] = (1, 2)) -> list[float]
 ])
 def test_a_fault_at_the_end_or_mid_run_aborts_the_run_naming_it_and_the_healthy_servo_stops_under_sync(
         tmp_path: Path, fault: str, where: str) -> None:
-    sets = [*RATE, "duration=2", *PATIENT_WATCHDOG]
+    sets = [*PATIENT_BUS, "duration=2"]
     with Servos(sets, (*BRAKE, "--fault", fault)) as servos:
         result, out = runs(tmp_path, servos.sets)
         said = servos.stop()
@@ -412,7 +420,7 @@ def test_a_fault_at_the_end_or_mid_run_aborts_the_run_naming_it_and_the_healthy_
     stop = next(e["detail"] for e in events if e["kind"] == "drive" and e["detail"].startswith("the stop"))
     healthy = "OPERATION ENABLED" if fault.endswith("stop") else "QUICK STOP ACTIVE"  # the runtime's hold() first
     faulted = "OPERATION ENABLED -> FAULT" if fault.endswith("stop") else "FAULT -> FAULT"
-    assert f"node 1 {healthy} -> SWITCH ON DISABLED; node 2 {faulted}" in stop, stop
+    assert f"node 1 {healthy} -> SWITCH ON DISABLED; node 2 {faulted}" in stop, (stop, result["reason"])
     # The healthy servo: its own stop (disable operation, brake closed) at the end; after the other's
     # fault mid-run the runtime's quick stop, then switched off once at rest, both under SYNC.
     stopped = (("OPERATION ENABLED -> SWITCHED ON (brake closed)", "SWITCHED ON -> SWITCH ON DISABLED")
@@ -463,7 +471,7 @@ def test_a_frozen_or_stopped_plant_leaves_the_servos_stopped_never_on_their_last
 @pytest.mark.processes
 @pytest.mark.realtime
 def test_a_servo_that_delivers_less_than_the_limit_caps_it_and_says_so(tmp_path: Path) -> None:
-    sets = [*RATE, "duration=2", *PATIENT_WATCHDOG]
+    sets = [*PATIENT_BUS, "duration=2"]
     with Servos(sets, ("--max-torque", "300")) as servos:
         result, out = runs(tmp_path, servos.sets)
         servos.stop()
@@ -486,7 +494,7 @@ def states_of(mcap: Path) -> list[dict]:
 @pytest.mark.processes
 @pytest.mark.realtime
 def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: Path) -> None:
-    sets = [*RATE, "duration=3", *PATIENT_WATCHDOG]
+    sets = [*PATIENT_BUS, "duration=3"]
     with Servos(sets, BRAKE) as servos:
         out = subprocess.run([sys.executable, "-m", "ctm.cli", "run", "paper-2link", "--mode", "realtime",
                               "--drive", "cia402", *sets_of(servos.sets),
@@ -516,7 +524,8 @@ def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: 
 @pytest.mark.processes
 @pytest.mark.realtime
 def test_a_hung_controller_makes_the_drive_quick_stop_and_the_servos_hold(tmp_path: Path) -> None:
-    sets = [*RATE, "duration=4", "clock.mode=realtime", "plant.drive=cia402", *PATIENT_WATCHDOG]
+    sets = [*RATE, "duration=4", "clock.mode=realtime", "plant.drive=cia402", *PATIENT_WATCHDOG,
+            *PATIENT_SERVOS]  # the gateway's watchdog is the subject, not the bus's
     with Servos(sets) as servos:
         scenario = load_scenario("paper-2link", servos.sets)
         with started_run(tmp_path, "cia402-hung", scenario, 500) as (services, mcap):

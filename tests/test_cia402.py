@@ -42,9 +42,10 @@ def options(**values: object) -> list[str]:
     return [f"plant.options.{key}={value}" for key, value in values.items()]
 
 
-# A whole run whose subject is not the bus's timing: a loaded 2-core machine has stalled the
-# emulator past plant.options.sync_timeout's 50 ms (on CI: the run aborted at a late TPDO before the
-# fault it was about), and the drive past the servos' 100 ms heartbeat consumer time.
+# A whole run whose subject is not the bus's timing waits as a loaded 2-core machine needs: past
+# plant.options.sync_timeout's 50 ms for a TPDO, past the servos' 100 ms heartbeat consumer time.
+# On CI the mid-run-fault run ended before its fault (the stop found node 2 in QUICK STOP ACTIVE),
+# for a reason the test did not print; it now does.
 PATIENT_SERVOS = options(sync_timeout=0.5, master_heartbeat=1.0)
 PATIENT_BUS = (*LOADED, *PATIENT_SERVOS)
 

@@ -32,7 +32,7 @@ from ctm.services.cia402.emulator import HEARTBEAT_LOST, Behaviour, Fault, Proce
 from ctm.services.cia402.power import (ENABLED, FAULT, QUICK_STOP, READY, SWITCH_ON_DISABLED, SWITCHED_ON, command_of,
                                    next_state, statusword)
 from ctm.services.cia402.settings import default_rated_torque, settings_of, to_per_mille
-from loaded import LOADED, RATE_HZ
+from loaded import LOADED, RATE_HZ, sets as set_args
 from test_services import PATIENT_WATCHDOG, assert_all_end_cleanly, started_run, stop_controller_for
 
 RATE = (f"clock.rate={RATE_HZ:g}",)
@@ -48,10 +48,6 @@ def options(**values: object) -> list[str]:
 # for a reason the test did not print; it now does.
 PATIENT_SERVOS = options(sync_timeout=0.5, master_heartbeat=1.0)
 PATIENT_BUS = (*LOADED, *PATIENT_SERVOS)
-
-
-def sets_of(assignments: list[str]) -> list[str]:
-    return [arg for assignment in assignments for arg in ("--set", assignment)]
 
 
 # --- the pure parts ---------------------------------------------------------------------------
@@ -367,7 +363,7 @@ def test_the_masters_loss_is_supervised_by_the_servos_and_a_reboot_is_named() ->
 
 def runs(tmp_path: Path, sets: list[str], drive: str = "cia402") -> tuple[dict, subprocess.CompletedProcess]:
     out = subprocess.run([sys.executable, "-m", "ctm.cli", "run", "paper-2link", "--mode", "realtime",
-                          "--drive", drive, *sets_of(sets), "--out", str(tmp_path), "--json"],
+                          "--drive", drive, *set_args(*sets), "--out", str(tmp_path), "--json"],
                          capture_output=True, text=True, timeout=180)
     return (json.loads(out.stdout) if out.stdout else {}), out
 
@@ -497,11 +493,8 @@ def states_of(mcap: Path) -> list[dict]:
 def test_a_realtime_run_through_the_cia402_drive_tracks_the_reference(tmp_path: Path) -> None:
     sets = [*PATIENT_BUS, "duration=3"]
     with Servos(sets, BRAKE) as servos:
-        out = subprocess.run([sys.executable, "-m", "ctm.cli", "run", "paper-2link", "--mode", "realtime",
-                              "--drive", "cia402", *sets_of(servos.sets),
-                              "--out", str(tmp_path), "--json"], capture_output=True, text=True, timeout=180)
+        result, out = runs(tmp_path, servos.sets)
         said = servos.stop()
-    result = json.loads(out.stdout)
     # Ran to its end: `ok`, or `degraded` (exit 3) where a loaded machine missed more than 1 %.
     assert result["outcome"] in ("ok", "degraded") and out.returncode == (0 if result["outcome"] == "ok" else 3)
     log = read_log(Path(result["mcap"]))
